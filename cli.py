@@ -1,0 +1,144 @@
+"""The ``fusion`` command line: argument parsing and printing only.
+
+Each command turns its options into the library's config objects and calls
+one library function that a user could call from Python with the same
+arguments. Heavy modules (numpy, OpenCV, torch) are imported inside the
+commands so that ``fusion --help`` stays fast.
+
+Errors of the library (:class:`fusion_data.errors.FusionError`) are printed on
+one line and exit with status 2; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import typer
+
+from fusion_data import __version__
+
+
+@dataclass
+class _Settings:
+    """Global options of this invocation (set by the app callback)."""
+
+    quiet: bool = False
+    debug: bool = False
+
+    @property
+    def progress(self) -> bool:
+        """Progress bars only for a person watching a terminal."""
+        return not self.quiet and sys.stdout.isatty()
+
+
+_settings = _Settings()
+
+app = typer.Typer(
+    name="fusion",
+    help="Camera + solid-state LiDAR datasets and early-fusion detectors for UAVs.",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"fusion {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or summaries; errors only."),
+    debug: bool = typer.Option(False, "--debug", help="Show the full traceback of an error."),
+) -> None:
+    _settings.quiet = quiet
+    _settings.debug = debug
+
+
+def _say(text: str) -> None:
+    if not _settings.quiet:
+        typer.echo(text)
+
+
+def _human_bytes(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} GB"
+
+
+@app.command()
+def synth(
+    out: Optional[Path] = typer.Argument(
+        None, help="Recording to write: NAME.bag, NAME.mcap (mcap-ros1) or a ROS2 bag folder. "
+        "Default: data/<scenario>-<flight>-s<seed>[.bag]."),
+    scenario: Optional[Literal["GL", "LL", "CD", "GL-D"]] = typer.Option(None, "--scenario",
+                                           help="Light: good light, low light, complete darkness, or GL with the "
+                                           "distractor instead of the target.", show_default="GL"),
+    flight: Optional[Literal["hover", "line", "square", "circle"]] = typer.Option(None, "--flight",
+                                         help="Detector flight.", show_default="hover"),
+    duration: Optional[float] = typer.Option(None, "--duration", help="Length in seconds.", show_default="10"),
+    fmt: Optional[Literal["bag", "mcap", "db3", "mcap-ros1"]] = typer.Option(None, "--format",
+                                      help="bag: ROS1; mcap / db3: ROS2 bag folder (mcap or sqlite3 storage); "
+                                      "mcap-ros1: bare MCAP file with the ros1 profile.", show_default="bag"),
+    lidar_msg: Optional[Literal["custom", "pointcloud2"]] = typer.Option(None, "--lidar-msg",
+                                            help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
+    image: Optional[Literal["raw", "jpeg"]] = typer.Option(None, "--image",
+                                        help="Image bgra8 or CompressedImage jpeg.", show_default="raw"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
+    rig: Optional[str] = typer.Option(None, "--rig", help="Rig preset name or YAML.", show_default="bit-mid40-zed2"),
+    layout: Optional[Literal["auto", "field", "street", "forest", "hangar"]] = typer.Option(None, "--layout",
+                                         help="Scene layout.", show_default="auto, from the seed"),
+    config: Optional[Path] = typer.Option(None, "--config", help="Synth YAML; options given here override it."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing recording."),
+    show_config: bool = typer.Option(False, "--show-config", help="Print the resolved config as YAML and exit."),
+) -> None:
+    """Write one synthetic flight recording (and its ground-truth sidecar) with the rig's real topics."""
+    from fusion_data.config import dump_yaml, load_model, validate
+    from fusion_data.synth.config import SynthConfig
+    from fusion_data.synth.recorder import default_output, synthesize
+
+    base = load_model(SynthConfig, config) if config else SynthConfig()
+    data = base.model_dump()
+    given = {"scenario": scenario, "flight": flight, "duration_s": duration, "format": fmt, "lidar_msg": lidar_msg,
+             "image": image, "seed": seed, "rig": rig}
+    data.update({k: v for k, v in given.items() if v is not None})
+    if layout is not None:
+        data["world"]["layout"] = layout
+    cfg = validate(SynthConfig, data, "command-line options")
+    if show_config:
+        typer.echo(dump_yaml(cfg), nl=False)
+        return
+    target = out if out is not None else default_output(cfg)
+    summary = synthesize(cfg, target, overwrite=overwrite, progress=_settings.progress)
+    rate = summary.duration_s / max(summary.wall_s, 1e-9)
+    _say(f"wrote {summary.path} ({summary.format}, {summary.duration_s:g} s, {summary.layout} layout, "
+         f"{_human_bytes(summary.bytes)}) in {summary.wall_s:.1f} s ({rate:.1f}x real time)")
+    for topic, n in summary.counts.items():
+        _say(f"  {topic}: {n} messages")
+    _say(f"  ground truth: {summary.truth} ({summary.frames_with_target} of {summary.frames} frames show the target)")
+
+
+def main() -> None:
+    """Console entry point: runs the app, turning library errors into one line and exit status 2."""
+    from fusion_data.errors import FusionError
+
+    try:
+        app()
+    except FusionError as err:
+        if _settings.debug:
+            raise
+        typer.echo(f"fusion: error: {err}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""YAML presets shipped with fusion (rig, synth, build, model and training configs)."""

@@ -1,0 +1,1 @@
+"""The RGBXYZ dataset format on disk: writer, reader, labels, subsets and splits."""

@@ -1,0 +1,1 @@
+"""Geometry, pose sync, motion compensation, projection and up-sampling: arrays in, arrays out."""

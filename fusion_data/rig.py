@@ -1,0 +1,181 @@
+"""The rig config: which topics carry which sensor, and how the sensors sit on the drone.
+
+A rig YAML (``configs/rig/*.yaml``) names the topics by role, the camera model
+(COLMAP model name and parameters), the LiDAR, the extrinsics ``T_cam_lidar``
+and ``T_body_lidar`` (``T_a_b`` maps points from frame b into frame a) and
+per-sensor time offsets. ``load_rig("bit-mid40-zed2")`` loads the preset of
+the paper's drone.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, field_validator, model_validator
+
+from fusion_data.config import StrictModel, load_model, resolve_preset
+
+#: Number of parameters of each COLMAP camera model, in COLMAP's order.
+CAMERA_MODEL_PARAMS: dict[str, int] = {
+    "SIMPLE_PINHOLE": 3,  # f, cx, cy
+    "PINHOLE": 4,  # fx, fy, cx, cy
+    "SIMPLE_RADIAL": 4,  # f, cx, cy, k
+    "RADIAL": 5,  # f, cx, cy, k1, k2
+    "OPENCV": 8,  # fx, fy, cx, cy, k1, k2, p1, p2
+    "FULL_OPENCV": 12,  # fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6
+    "OPENCV_FISHEYE": 8,  # fx, fy, cx, cy, k1, k2, k3, k4
+}
+
+#: How far a configured rotation may be from orthonormal before it is taken for a typo.
+ROTATION_TOLERANCE = 1e-3
+
+
+class Topics(StrictModel):
+    """Topic of each sensor role. Optional roles may be left out."""
+
+    camera: str = Field(description="sensor_msgs/Image or CompressedImage of the camera")
+    camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo of the camera")
+    lidar: str = Field(description="livox_ros_driver(2)/CustomMsg or sensor_msgs/PointCloud2")
+    pose: str = Field(description="pose of the body in the world: PoseStamped, Odometry, TF ...")
+    velocity: str | None = Field(None, description="geometry_msgs/TwistStamped in the body frame")
+    imu: str | None = Field(None, description="sensor_msgs/Imu")
+    target_pose: str | None = Field(None, description="ground-truth pose of the target (motion capture)")
+    distractor_pose: str | None = Field(None, description="ground-truth pose of the distractor")
+
+
+class Frames(StrictModel):
+    """ROS frame ids of the rig (used in headers and TF)."""
+
+    world: str = "map"
+    body: str = "base_link"
+    lidar: str = "livox_frame"
+    camera: str = "camera_optical_frame"
+
+
+class Camera(StrictModel):
+    """Camera model in COLMAP terms (pixel centre of the top-left pixel at (0, 0))."""
+
+    model: Literal[
+        "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE"
+    ] = "PINHOLE"
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    params: list[float]
+    rate_hz: float = Field(10.0, gt=0)
+    encoding: Literal["bgra8", "bgr8", "rgb8", "rgba8", "mono8"] = "bgra8"
+
+    @model_validator(mode="after")
+    def _check_params(self) -> Camera:
+        want = CAMERA_MODEL_PARAMS[self.model]
+        if len(self.params) != want:
+            raise ValueError(f"camera model {self.model} takes {want} params, got {len(self.params)}")
+        return self
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsic matrix."""
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+            fx = fy = p[0]
+            cx, cy = p[1], p[2]
+        else:
+            fx, fy, cx, cy = p[:4]
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def distortion(self) -> tuple[str, np.ndarray]:
+        """The distortion as CameraInfo states it: (distortion_model, D).
+
+        ``plumb_bob`` (k1, k2, p1, p2, k3), ``rational_polynomial``
+        (k1, k2, p1, p2, k3, k4, k5, k6) or ``equidistant`` (k1..k4, OpenCV's
+        fisheye model); the coefficient vectors are OpenCV's too.
+        """
+        p = self.params
+        if self.model in ("SIMPLE_PINHOLE", "PINHOLE"):
+            return "plumb_bob", np.zeros(5)
+        if self.model == "SIMPLE_RADIAL":
+            return "plumb_bob", np.array([p[3], 0.0, 0.0, 0.0, 0.0])
+        if self.model == "RADIAL":
+            return "plumb_bob", np.array([p[3], p[4], 0.0, 0.0, 0.0])
+        if self.model == "OPENCV":
+            return "plumb_bob", np.array([*p[4:8], 0.0])
+        if self.model == "FULL_OPENCV":
+            return "rational_polynomial", np.array(p[4:12])
+        return "equidistant", np.array(p[4:8])
+
+
+class Lidar(StrictModel):
+    """The LiDAR: a Livox Mid-40 style sensor with a circular field of view."""
+
+    model: Literal["livox-mid40"] = "livox-mid40"
+    fov_deg: float = Field(38.4, gt=0, lt=180)
+    points_per_second: int = Field(100_000, gt=0)
+    scan_rate_hz: float = Field(100.0, gt=0)
+
+
+class Transform(StrictModel):
+    """A rigid transform ``T_a_b`` as rotation ``R`` (3x3, rows) and translation ``t`` (metres)."""
+
+    R: list[list[float]] = Field(default_factory=lambda: np.eye(3).tolist())
+    t: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    @field_validator("R")
+    @classmethod
+    def _check_rotation(cls, R: list[list[float]]) -> list[list[float]]:
+        a = np.asarray(R, dtype=float)
+        if a.shape != (3, 3):
+            raise ValueError(f"R must be 3x3, got shape {a.shape}")
+        err = np.abs(a @ a.T - np.eye(3)).max()
+        if err > ROTATION_TOLERANCE or np.linalg.det(a) < 0:
+            raise ValueError(f"R is not a rotation (|R R^T - I| = {err:.2g}, det = {np.linalg.det(a):.4f})")
+        return R
+
+    @field_validator("t")
+    @classmethod
+    def _check_translation(cls, t: list[float]) -> list[float]:
+        if len(t) != 3:
+            raise ValueError(f"t must have 3 values, got {len(t)}")
+        return t
+
+    def matrix(self) -> np.ndarray:
+        """4x4 homogeneous matrix; R is projected onto the nearest rotation (SVD)."""
+        u, _, vt = np.linalg.svd(np.asarray(self.R, dtype=float))
+        T = np.eye(4)
+        T[:3, :3] = u @ vt
+        T[:3, 3] = self.t
+        return T
+
+
+class Extrinsics(StrictModel):
+    """Sensor poses: ``T_cam_lidar`` maps LiDAR points into the camera, ``T_body_lidar`` into the body."""
+
+    T_cam_lidar: Transform
+    T_body_lidar: Transform = Field(default_factory=Transform)
+
+
+class TimeOffsets(StrictModel):
+    """Nanoseconds added to each sensor's stamps to bring it onto the common clock."""
+
+    camera_ns: int = 0
+    lidar_ns: int = 0
+    pose_ns: int = 0
+
+
+class Rig(StrictModel):
+    """A complete rig description (see ``configs/rig/bit-mid40-zed2.yaml``)."""
+
+    name: str
+    description: str = ""
+    topics: Topics
+    frames: Frames = Field(default_factory=Frames)
+    camera: Camera
+    lidar: Lidar = Field(default_factory=Lidar)
+    extrinsics: Extrinsics
+    time_offsets: TimeOffsets = Field(default_factory=TimeOffsets)
+
+
+def load_rig(name_or_path: str | Path) -> Rig:
+    """Load a rig from a YAML path or a preset name such as ``bit-mid40-zed2``."""
+    return load_model(Rig, resolve_preset("rig", name_or_path))

@@ -1,0 +1,132 @@
+"""Ground truth of a synthetic recording: exact 2D boxes of the UAVs in every camera frame.
+
+Written as a JSON sidecar next to the recording (``NAME.truth.json``), so a
+dataset can be labelled without any detector and every test can check the
+geometry against an independent projection.
+
+Boxes are ``[x_min, y_min, x_max, y_max]`` in pixel coordinates where integer
+values are pixel centres (OpenCV's convention, DESIGN.md section 3): the image
+spans -0.5 .. W-0.5, and a box around pixels 10..20 is [9.5, ..., 20.5, ...].
+``box`` bounds the pixels where the UAV is visible (occlusions and image
+borders applied, pixel accurate); ``box_full`` bounds the UAV's whole
+projection (the amodal box), computed from its exact surface.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fusion_data.synth.camera import CameraSim, Render, pixel_rays, project, shape_surface_points
+from fusion_data.synth.shapes import INTERSECT
+
+TRUTH_FORMAT = "fusion-synth-truth"
+TRUTH_VERSION = 1
+CLASSES = ("target", "distractor")
+BOX_CONVENTION = (
+    "[x_min, y_min, x_max, y_max] in pixels; integer coordinates are pixel centres "
+    "(top-left pixel centre at 0,0), so the image spans -0.5..W-0.5"
+)
+
+
+def truth_path(recording: Path) -> Path:
+    """The sidecar path of a recording: ``flight.bag`` / ``flight/`` / ``flight.mcap`` -> ``flight.truth.json``."""
+    name = recording.name
+    for suffix in (".bag", ".mcap"):
+        if name.endswith(suffix):
+            name = name[: -len(suffix)]
+    return recording.with_name(name + ".truth.json")
+
+
+def _round(values: np.ndarray, digits: int = 3) -> list[float]:
+    return [round(float(v), digits) for v in values]
+
+
+class TruthRecorder:
+    """Collects the per-frame ground truth and writes the sidecar atomically."""
+
+    def __init__(self, camera: CameraSim, T_lidar_cam: np.ndarray, fov_deg: float, header: dict[str, Any]) -> None:
+        self.camera = camera
+        self.scene = camera.scene
+        self.T_lidar_cam = T_lidar_cam
+        self.half_fov = fov_deg / 2
+        self.header = header
+        self.frames: list[dict[str, Any]] = []
+
+    def add_frame(self, index: int, stamp_ns: int, t: float, render: Render, lidar_points: dict[str, int]) -> None:
+        """Record the UAVs of one rendered frame; ``lidar_points`` counts LiDAR returns per UAV."""
+        T_wc = self.camera.camera_pose(t)
+        T_cw = np.linalg.inv(T_wc)
+        objects = []
+        for name, shapes_range in self.scene.body_range.items():
+            R_b, p_b = self.scene.body_pose(name, np.array([t]))
+            centre_cam = T_cw[:3, :3] @ p_b[0] + T_cw[:3, 3]
+            if centre_cam[2] <= 0.1:
+                continue  # behind the camera
+            shapes = [self.scene.shapes[k] for k in shapes_range]
+            pts_body = np.concatenate([shape_surface_points(s) for s in shapes])
+            pts_cam = (pts_body @ R_b[0].T + p_b[0]) @ T_cw[:3, :3].T + T_cw[:3, 3]
+            if pts_cam[:, 2].min() <= 0.05:
+                continue
+            uv = project(self.camera.cam, pts_cam)
+            box_full = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+            visible = np.isin(render.shape, np.array(list(shapes_range)))
+            n_visible = int(visible.sum())
+            box = None
+            if n_visible:
+                ys, xs = np.nonzero(visible)
+                box = [xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]
+            n_full = self._silhouette_pixels(t, name, box_full)
+            c_lidar = self.T_lidar_cam[:3, :3] @ centre_cam + self.T_lidar_cam[:3, 3]
+            angle = float(np.degrees(np.arccos(np.clip(c_lidar[0] / np.linalg.norm(c_lidar), -1, 1))))
+            objects.append({
+                "class": name,
+                "class_id": CLASSES.index(name),
+                "visible": n_visible > 0,
+                "box": _round(np.array(box)) if box is not None else None,
+                "box_full": _round(box_full),
+                "visible_pixels": n_visible,
+                "visible_fraction": round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0,
+                "in_lidar_fov": angle <= self.half_fov,
+                "lidar_angle_deg": round(angle, 3),
+                "lidar_points": int(lidar_points.get(name, 0)),
+                "distance_m": round(float(np.linalg.norm(centre_cam)), 4),
+                "position_cam": _round(centre_cam, 4),
+            })
+        self.frames.append({"index": index, "stamp_ns": int(stamp_ns), "objects": objects})
+
+    def _silhouette_pixels(self, t: float, name: str, box: np.ndarray) -> int:
+        """Pixels (image borders ignored) whose ray hits the UAV when nothing else is in the way."""
+        x0, y0 = int(np.floor(box[0] + 0.5)), int(np.floor(box[1] + 0.5))
+        x1, y1 = int(np.ceil(box[2] - 0.5)), int(np.ceil(box[3] - 0.5))
+        if x1 < x0 or y1 < y0 or (x1 - x0 + 1) * (y1 - y0 + 1) > 4_000_000:
+            return 0
+        v, u = np.mgrid[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
+        rays = pixel_rays(self.camera.cam, u.ravel(), v.ravel())
+        T_wc = self.camera.camera_pose(t)
+        D = rays @ T_wc[:3, :3].T
+        R_b, p_b = self.scene.body_pose(name, np.array([t]))
+        o_b = R_b[0].T @ (T_wc[:3, 3] - p_b[0])
+        d_b = D @ R_b[0]
+        hit = np.zeros(len(D), bool)
+        for k in self.scene.body_range[name]:
+            s = self.scene.shapes[k]
+            hit |= np.isfinite(INTERSECT[s.kind](s.R.T @ (o_b - s.t), d_b @ s.R, s.size))
+        return int(hit.sum())
+
+    def write(self, path: Path) -> None:
+        """Write the sidecar JSON (temporary name, then rename)."""
+        doc = dict(self.header)
+        doc["frames"] = self.frames
+        tmp = path.with_name(path.name + ".partial")
+        tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
+        os.replace(tmp, path)
+
+
+def load_truth(path: str | Path) -> dict[str, Any]:
+    """Read a ground-truth sidecar."""
+    return json.loads(Path(path).read_text(encoding="utf-8"))
