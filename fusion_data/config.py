@@ -149,10 +149,9 @@ def resolve_preset(kind: str, name_or_path: str | Path) -> Path:
     path = Path(name_or_path)
     if path.is_file():
         return path
-    name = str(name_or_path)
-    if name.endswith(".yaml"):
-        name = Path(name).stem
-    if name in preset_names(kind):
+    # only a bare name is a preset: a missing path must not fall back to a shipped file
+    name = path.stem if path.suffix == ".yaml" else str(name_or_path)
+    if len(path.parts) == 1 and name in preset_names(kind):
         with resources.as_file(resources.files("fusion_configs").joinpath(kind, f"{name}.yaml")) as p:
             return Path(p)
     known = ", ".join(preset_names(kind)) or "none"

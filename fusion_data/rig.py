@@ -71,6 +71,11 @@ class Camera(StrictModel):
         want = CAMERA_MODEL_PARAMS[self.model]
         if len(self.params) != want:
             raise ValueError(f"camera model {self.model} takes {want} params, got {len(self.params)}")
+        if not np.isfinite(self.params).all():
+            raise ValueError(f"camera params must be finite numbers, got {self.params}")
+        focal = self.params[:1] if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else self.params[:2]
+        if min(focal) <= 0:
+            raise ValueError(f"focal lengths must be positive, got {focal}")
         return self
 
     @property
@@ -127,8 +132,10 @@ class Transform(StrictModel):
         a = np.asarray(R, dtype=float)
         if a.shape != (3, 3):
             raise ValueError(f"R must be 3x3, got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError("R must hold finite numbers")
         err = np.abs(a @ a.T - np.eye(3)).max()
-        if err > ROTATION_TOLERANCE or np.linalg.det(a) < 0:
+        if not (err <= ROTATION_TOLERANCE and np.linalg.det(a) > 0):
             raise ValueError(f"R is not a rotation (|R R^T - I| = {err:.2g}, det = {np.linalg.det(a):.4f})")
         return R
 
@@ -137,6 +144,8 @@ class Transform(StrictModel):
     def _check_translation(cls, t: list[float]) -> list[float]:
         if len(t) != 3:
             raise ValueError(f"t must have 3 values, got {len(t)}")
+        if not np.isfinite(t).all():
+            raise ValueError("t must hold finite numbers")
         return t
 
     def matrix(self) -> np.ndarray:

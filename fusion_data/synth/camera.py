@@ -27,16 +27,79 @@ from fusion_data.synth.shapes import INTERSECT, NORMAL, Shape
 from fusion_data.synth.textures import lit_windows, surface_albedo
 
 HAZE_M = 350.0
+#: Rays per pixel along each axis in the windows around the UAVs.
+SUPERSAMPLE = 4
 _UNIT_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
 @dataclass
+class Grid:
+    """Where a trace casts its rays: image pixels ``x0..x0+w``, ``y0..y0+h``, each split ``scale`` x ``scale``.
+
+    Sample (i, j) looks through image point u = x0 + (j + 0.5) / scale - 0.5,
+    v = y0 + (i + 0.5) / scale - 0.5 (pixel centres at integers).
+    """
+
+    x0: int
+    y0: int
+    w: int
+    h: int
+    scale: int = 1
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.h * self.scale, self.w * self.scale
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """Image coordinates (u, v) of every sample, each (rows, cols)."""
+        s = self.scale
+        j = np.arange(self.w * s)
+        i = np.arange(self.h * s)
+        u = self.x0 + (j + 0.5) / s - 0.5
+        v = self.y0 + (i + 0.5) / s - 0.5
+        return np.meshgrid(u, v)
+
+    def window(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+        """A pixel box (x0, y0, x1, y1, end exclusive) as sample index ranges of this grid, or None."""
+        s = self.scale
+        c0, r0 = (max(box[0], self.x0) - self.x0) * s, (max(box[1], self.y0) - self.y0) * s
+        c1 = (min(box[2], self.x0 + self.w) - self.x0) * s
+        r1 = (min(box[3], self.y0 + self.h) - self.y0) * s
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return c0, r0, c1, r1
+
+
+@dataclass
+class Trace:
+    """What the rays of a grid hit: depth, shape index and the surface terms shading needs."""
+
+    grid: Grid
+    rays: np.ndarray  # world directions (rows, cols, 3)
+    depth: np.ndarray
+    index: np.ndarray
+    albedo: np.ndarray
+    normal: np.ndarray
+    specular: np.ndarray
+    emission: np.ndarray
+
+
+@dataclass
 class Render:
-    """A rendered frame: BGR image (H, W, 3) uint8, shape index per pixel, depth along the ray (m)."""
+    """A rendered frame.
+
+    Attributes:
+        bgr: the image (H, W, 3) uint8, OpenCV channel order.
+        shape: index of the shape seen at each pixel centre (-1 sky, 0 ground).
+        depth: distance along each pixel's ray (m).
+        fine: per UAV, the supersampled trace of the window around it; the
+            ground truth measures boxes and coverage there, to 1/scale pixel.
+    """
 
     bgr: np.ndarray
     shape: np.ndarray
     depth: np.ndarray
+    fine: dict[str, Trace]
 
 
 def pixel_rays(cam: CameraConfig, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -161,55 +224,99 @@ class CameraSim:
     def render(self, t: float, rng: np.random.Generator) -> Render:
         """Render the frame at recording time ``t`` (s); ``rng`` draws the sensor noise.
 
-        A depth pass finds the closest shape per pixel; then the pixels are
-        grouped by shape (one stable radix sort of the index image) and each
-        shape shades only its own pixels. Lighting runs once over the image.
+        The whole image is traced with one ray per pixel; the window around each
+        UAV is traced again with SUPERSAMPLE x SUPERSAMPLE rays per pixel and
+        averaged, so thin parts (rotor disks seen edge-on, arms, legs) show as
+        the partial pixels a real camera records.
         """
         T_wc = self.camera_pose(t)
+        boxes = self._shape_boxes(t, T_wc)
+        full = self._trace(Grid(0, 0, self.W, self.H), self.rays, T_wc, boxes)
+        radiance = self._shade(T_wc[:3, 3].astype(np.float32), full)
+        fine: dict[str, Trace] = {}
+        for name, shape_ids in self.scene.body_range.items():
+            parts = [b for b in boxes if b[0] in shape_ids]
+            if not parts:
+                continue
+            x0 = max(min(b[4][0] for b in parts) - 1, 0)
+            y0 = max(min(b[4][1] for b in parts) - 1, 0)
+            x1 = min(max(b[4][2] for b in parts) + 1, self.W)
+            y1 = min(max(b[4][3] for b in parts) + 1, self.H)
+            grid = Grid(x0, y0, x1 - x0, y1 - y0, SUPERSAMPLE)
+            u, v = grid.points()
+            rays = pixel_rays(self.cam, u.ravel(), v.ravel()).reshape(*grid.shape, 3).astype(np.float32)
+            near = [b for b in boxes if b[4][0] < x1 and b[4][2] > x0 and b[4][1] < y1 and b[4][3] > y0]
+            trace = self._trace(grid, rays, T_wc, near)
+            sub = self._shade(T_wc[:3, 3].astype(np.float32), trace)
+            s = SUPERSAMPLE
+            radiance[y0:y1, x0:x1] = sub.reshape(y1 - y0, s, x1 - x0, s, 3).mean(axis=(1, 3))
+            fine[name] = trace
+        radiance = self._lamp_glow(T_wc, full.depth, radiance)
+        return Render(self._sensor(radiance, rng), full.index.astype(np.int32), full.depth, fine)
+
+    def _shape_boxes(self, t: float, T_wc: np.ndarray) -> list[tuple]:
+        """(index, shape, R_world_shape, t_world_shape, pixel box) of every shape that may be in view."""
+        R_wc, o = T_wc[:3, :3], T_wc[:3, 3]
+        out = []
+        for k, shape, R_ws, t_ws in self.placed_shapes(t):
+            corners = (_UNIT_CORNERS * shape.size) @ R_ws.T + (t_ws - o)
+            box = self._screen_box(corners @ R_wc)
+            if box is not None:
+                out.append((k, shape, R_ws, t_ws, box))
+        return out
+
+    def _trace(self, grid: Grid, rays_cam: np.ndarray, T_wc: np.ndarray, boxes: list[tuple]) -> Trace:
+        """Closest hit and surface terms for every sample of ``grid``.
+
+        A depth pass over the shapes (each only inside its pixel box) finds
+        the closest shape per sample; the samples are then grouped by shape
+        (one stable radix sort of the index image) and each shape evaluates
+        its texture and normal on its own samples only.
+        """
         R_wc, o64 = T_wc[:3, :3], T_wc[:3, 3]
         o = o64.astype(np.float32)
-        D = self.rays @ R_wc.T.astype(np.float32)
-        H, W = self.H, self.W
+        D = rays_cam @ R_wc.T.astype(np.float32)
+        rows, cols = grid.shape
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where((D[..., 2] < 0) & (o[2] > 0), -o[2] / D[..., 2], np.inf).astype(np.float32)
         index = np.where(np.isfinite(depth), GROUND, NO_HIT).astype(np.int16)
 
         placed = {}
-        for k, shape, R_ws, t_ws in self.placed_shapes(t):
-            corners = (_UNIT_CORNERS * shape.size) @ R_ws.T + (t_ws - o64)
-            box = self._screen_box(corners @ R_wc)
-            if box is None:
+        for k, shape, R_ws, t_ws, box in boxes:
+            win = grid.window(box)
+            if win is None:
                 continue
-            x0, y0, x1, y1 = box
+            c0, r0, c1, r1 = win
             R32 = R_ws.astype(np.float32)
             o_l = (R_ws.T @ (o64 - t_ws)).astype(np.float32)
             size = shape.size.astype(np.float32)
-            tt = INTERSECT[shape.kind](o_l, D[y0:y1, x0:x1].reshape(-1, 3) @ R32, size).reshape(y1 - y0, x1 - x0)
-            win_depth = depth[y0:y1, x0:x1]
+            tt = INTERSECT[shape.kind](o_l, D[r0:r1, c0:c1].reshape(-1, 3) @ R32, size).reshape(r1 - r0, c1 - c0)
+            win_depth = depth[r0:r1, c0:c1]
             closer = tt < win_depth
             if closer.any():
                 win_depth[closer] = tt[closer]
-                index[y0:y1, x0:x1][closer] = k
+                index[r0:r1, c0:c1][closer] = k
                 placed[k] = (shape, R32, o_l, size)
 
+        n = rows * cols
         flat_index = index.ravel()
         order = np.argsort(flat_index, kind="stable")
         starts = np.searchsorted(flat_index[order], np.arange(-1, len(self.scene.shapes) + 1))
         D_flat = D.reshape(-1, 3)
         depth_flat = depth.ravel()
-        albedo = np.zeros((H * W, 3), np.float32)
-        normal = np.zeros((H * W, 3), np.float32)
+        albedo = np.zeros((n, 3), np.float32)
+        normal = np.zeros((n, 3), np.float32)
         normal[:, 2] = 1.0
-        specular = np.zeros(H * W, np.float32)
-        emission = np.zeros((H * W, 3), np.float32)
+        specular = np.zeros(n, np.float32)
+        emission = np.zeros((n, 3), np.float32)
 
         pix = order[starts[GROUND + 1] : starts[GROUND + 2]]
         if len(pix):
             tg = depth_flat[pix]
             dg = D_flat[pix]
             xy = o[:2] + tg[:, None] * dg[:, :2]
-            # footprint of a pixel on the ground: between t/f across and t/(f cos) along the ray
-            footprint = tg / (self.focal * np.sqrt(np.maximum(np.abs(dg[:, 2]), 0.02)))
+            # footprint of a sample on the ground: between t/f across and t/(f cos) along the ray
+            footprint = tg / (self.focal * grid.scale * np.sqrt(np.maximum(np.abs(dg[:, 2]), 0.02)))
             albedo[pix] = self.scene.world.ground.sample(xy, footprint)
 
         lit_fraction = self.scene.world.lighting.lit_windows
@@ -228,20 +335,16 @@ class CameraSim:
             if m.texture == "windows" and lit_fraction > 0:
                 lit = lit_windows(p_l, n_l, m.scale, lit_fraction, self.seed + k)
                 emission[pix[lit]] += np.array([0.5, 0.38, 0.2], np.float32)
+        hw3 = (rows, cols, 3)
+        return Trace(grid, D, depth, index, albedo.reshape(hw3), normal.reshape(hw3),
+                     specular.reshape(rows, cols), emission.reshape(hw3))
 
-        shape_hw = (H, W, 3)
-        radiance = self._shade(o, D, depth, index, albedo.reshape(shape_hw), normal.reshape(shape_hw),
-                               specular.reshape(H, W), emission.reshape(shape_hw))
-        radiance = self._lamp_glow(T_wc, depth, radiance)
-        return Render(self._sensor(radiance, rng), index.astype(np.int32), depth)
-
-    def _shade(self, o: np.ndarray, D: np.ndarray, depth: np.ndarray, index: np.ndarray,
-               albedo: np.ndarray, normal: np.ndarray, specular: np.ndarray,
-               emission: np.ndarray) -> np.ndarray:
-        """Radiance (H, W, 3): sky where nothing was hit, lit surfaces elsewhere."""
+    def _shade(self, o: np.ndarray, tr: Trace) -> np.ndarray:
+        """Radiance (rows, cols, 3) of a trace: sky where nothing was hit, lit surfaces elsewhere."""
         light = self.scene.world.lighting
+        D, depth, index = tr.rays, tr.depth, tr.index
+        albedo, n, specular, emission = tr.albedo, tr.normal, tr.specular, tr.emission
         sky = index == NO_HIT
-        n = normal
         amb = (0.6 + 0.4 * n[..., 2])[..., None] * light.ambient.astype(np.float32)
         col = albedo * amb
         shiny = np.nonzero((specular > 0) & ~sky)
@@ -266,8 +369,10 @@ class CameraSim:
             Ls = L[shiny]
             h = Ls + view
             h /= np.linalg.norm(h, axis=1, keepdims=True)
-            glint = specular[shiny] * np.maximum(np.einsum("ij,ij->i", n[shiny], h), 0) ** 32
-            col[shiny] += (2.0 * glint * (ndl[shiny] > 0) / dist2[shiny])[:, None] * lamp
+            # a broad glossy lobe: the lamp's reflection on shells and rotors makes the
+            # target stand out at night, as the paper observes for its LL subset
+            glint = specular[shiny] * np.maximum(np.einsum("ij,ij->i", n[shiny], h), 0) ** 12
+            col[shiny] += (4.0 * glint * (ndl[shiny] > 0) / dist2[shiny])[:, None] * lamp
         col += emission
         if np.any(light.sun > 0):
             fog = np.exp(-np.where(sky, 0, depth) / HAZE_M)[..., None]

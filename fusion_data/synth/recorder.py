@@ -132,11 +132,11 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
         shutil.rmtree(staging)
     staging.mkdir()
     try:
-        summary = _record(cfg, rig, staging / out.name, out, truth_file, progress)
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(staging / out.name, out)
-        summary.path = out
+        summary = _record(cfg, rig, staging / out.name, out, staging / truth_file.name, progress)
+        # the recording first, its sidecar last: a sidecar never exists without its recording
+        _commit(staging / out.name, out)
+        _commit(staging / truth_file.name, truth_file)
+        summary.path, summary.truth = out, truth_file
         summary.bytes = _recording_size(out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -144,7 +144,21 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
     return summary
 
 
+def _commit(src: Path, dst: Path) -> None:
+    """Move a finished file or folder into place, replacing what was there only once it is ready."""
+    if not dst.exists() or (src.is_file() and dst.is_file()):
+        os.replace(src, dst)  # atomic, also over an existing file
+        return
+    old = dst.with_name(f".{dst.name}.old")
+    if old.exists():
+        shutil.rmtree(old) if old.is_dir() else old.unlink()
+    os.replace(dst, old)
+    os.replace(src, dst)
+    shutil.rmtree(old) if old.is_dir() else old.unlink()
+
+
 def _record(cfg: SynthConfig, rig: Rig, path: Path, final: Path, truth_file: Path, progress: bool) -> SynthSummary:
+    """Record into ``path`` and write the sidecar to ``truth_file`` (both in the staging folder)."""
     seq = np.random.SeedSequence([cfg.seed, 0x5EED])
     r_time, r_cam, r_lidar, r_imu, r_noise = (np.random.default_rng(s) for s in seq.spawn(5))
     world = build_world(cfg.scenario, cfg.flight, cfg.seed, cfg.world.layout, cfg.world.look_away_fraction)

@@ -7,9 +7,10 @@ geometry against an independent projection.
 Boxes are ``[x_min, y_min, x_max, y_max]`` in pixel coordinates where integer
 values are pixel centres (OpenCV's convention, DESIGN.md section 3): the image
 spans -0.5 .. W-0.5, and a box around pixels 10..20 is [9.5, ..., 20.5, ...].
-``box`` bounds the pixels where the UAV is visible (occlusions and image
-borders applied, pixel accurate); ``box_full`` bounds the UAV's whole
-projection (the amodal box), computed from its exact surface.
+``box_full`` bounds the UAV's whole projection (the amodal box), computed
+from its exact surface; ``box`` is what a careful labeller draws: the box of
+the visible UAV, i.e. ``box_full`` clipped to the image when nothing hides
+it, else the extent of its visible part measured on a supersampled render.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion_data.synth.camera import CameraSim, Render, pixel_rays, project, shape_surface_points
+from fusion_data.synth.camera import SUPERSAMPLE, CameraSim, Grid, Render, pixel_rays, project, shape_surface_points
 from fusion_data.synth.shapes import INTERSECT
 
 TRUTH_FORMAT = "fusion-synth-truth"
@@ -58,9 +59,16 @@ class TruthRecorder:
         self.frames: list[dict[str, Any]] = []
 
     def add_frame(self, index: int, stamp_ns: int, t: float, render: Render, lidar_points: dict[str, int]) -> None:
-        """Record the UAVs of one rendered frame; ``lidar_points`` counts LiDAR returns per UAV."""
+        """Record the UAVs of one rendered frame; ``lidar_points`` counts LiDAR returns per UAV.
+
+        ``box_full`` is the box of the projected surface. Where nothing hides
+        the UAV, ``box`` is that box clipped to the image; where something
+        does, it bounds the visible part, measured on the renderer's
+        supersampled window (to a quarter pixel).
+        """
         T_wc = self.camera.camera_pose(t)
         T_cw = np.linalg.inv(T_wc)
+        w, h = self.camera.W, self.camera.H
         objects = []
         for name, shapes_range in self.scene.body_range.items():
             R_b, p_b = self.scene.body_pose(name, np.array([t]))
@@ -74,22 +82,31 @@ class TruthRecorder:
                 continue
             uv = project(self.camera.cam, pts_cam)
             box_full = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-            visible = np.isin(render.shape, np.array(list(shapes_range)))
-            n_visible = int(visible.sum())
+            n_full = self._coverage(t, T_wc, name, self._grid_around(box_full)).sum() / SUPERSAMPLE**2
+
             box = None
-            if n_visible:
-                ys, xs = np.nonzero(visible)
-                box = [xs.min() - 0.5, ys.min() - 0.5, xs.max() + 0.5, ys.max() + 0.5]
-            n_full = self._silhouette_pixels(t, name, box_full)
+            n_visible = 0.0
+            trace = render.fine.get(name)
+            if trace is not None:
+                seen = np.isin(trace.index, np.array(list(shapes_range)))
+                n_visible = float(seen.sum()) / SUPERSAMPLE**2
+                hidden = self._coverage(t, T_wc, name, trace.grid) & ~seen
+                if n_visible and not hidden.any():
+                    box = np.clip(box_full, -0.5, [w - 0.5, h - 0.5, w - 0.5, h - 0.5])
+                elif n_visible:
+                    u, v = trace.grid.points()
+                    half = 0.5 / SUPERSAMPLE
+                    box = np.array([u[seen].min() - half, v[seen].min() - half,
+                                    u[seen].max() + half, v[seen].max() + half])
             c_lidar = self.T_lidar_cam[:3, :3] @ centre_cam + self.T_lidar_cam[:3, 3]
             angle = float(np.degrees(np.arccos(np.clip(c_lidar[0] / np.linalg.norm(c_lidar), -1, 1))))
             objects.append({
                 "class": name,
                 "class_id": CLASSES.index(name),
-                "visible": n_visible > 0,
-                "box": _round(np.array(box)) if box is not None else None,
+                "visible": box is not None,
+                "box": _round(box) if box is not None else None,
                 "box_full": _round(box_full),
-                "visible_pixels": n_visible,
+                "visible_pixels": round(n_visible, 3),
                 "visible_fraction": round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0,
                 "in_lidar_fov": angle <= self.half_fov,
                 "lidar_angle_deg": round(angle, 3),
@@ -99,15 +116,20 @@ class TruthRecorder:
             })
         self.frames.append({"index": index, "stamp_ns": int(stamp_ns), "objects": objects})
 
-    def _silhouette_pixels(self, t: float, name: str, box: np.ndarray) -> int:
-        """Pixels (image borders ignored) whose ray hits the UAV when nothing else is in the way."""
+    @staticmethod
+    def _grid_around(box: np.ndarray) -> Grid:
+        """A supersampled grid over the pixels a box touches (image borders ignored)."""
         x0, y0 = int(np.floor(box[0] + 0.5)), int(np.floor(box[1] + 0.5))
-        x1, y1 = int(np.ceil(box[2] - 0.5)), int(np.ceil(box[3] - 0.5))
-        if x1 < x0 or y1 < y0 or (x1 - x0 + 1) * (y1 - y0 + 1) > 4_000_000:
-            return 0
-        v, u = np.mgrid[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
+        x1, y1 = int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1
+        return Grid(x0, y0, max(x1 - x0, 1), max(y1 - y0, 1), SUPERSAMPLE)
+
+    def _coverage(self, t: float, T_wc: np.ndarray, name: str, grid: Grid) -> np.ndarray:
+        """Which samples of ``grid`` see the UAV ``name`` when nothing else is in the way."""
+        rows, cols = grid.shape
+        if rows * cols > 16_000_000:
+            return np.zeros((rows, cols), bool)
+        u, v = grid.points()
         rays = pixel_rays(self.camera.cam, u.ravel(), v.ravel())
-        T_wc = self.camera.camera_pose(t)
         D = rays @ T_wc[:3, :3].T
         R_b, p_b = self.scene.body_pose(name, np.array([t]))
         o_b = R_b[0].T @ (T_wc[:3, 3] - p_b[0])
@@ -116,7 +138,7 @@ class TruthRecorder:
         for k in self.scene.body_range[name]:
             s = self.scene.shapes[k]
             hit |= np.isfinite(INTERSECT[s.kind](s.R.T @ (o_b - s.t), d_b @ s.R, s.size))
-        return int(hit.sum())
+        return hit.reshape(rows, cols)
 
     def write(self, path: Path) -> None:
         """Write the sidecar JSON (temporary name, then rename)."""

@@ -194,7 +194,7 @@ def _lighting(scenario: str, rng: np.random.Generator, lamp_pos: np.ndarray | No
                         lit_windows=0.0)
     if scenario == "LL":
         return Lighting(sun_dir, _v(0, 0, 0), _v(0.004, 0.0045, 0.007),
-                        _v(0.002, 0.0025, 0.006), _v(0.012, 0.009, 0.006), lamp_pos,
+                        _v(0.001, 0.0012, 0.003), _v(0.004, 0.003, 0.002), lamp_pos,
                         _v(1.0, 0.72, 0.42) * rng.uniform(2.5, 4.0),
                         exposure=2.0, noise=4.0, shot=0.6, black=2.0, clouds=0.0, lit_windows=0.25)
     if scenario == "CD":

@@ -1,0 +1,44 @@
+"""Shared fixtures: short synthetic recordings (made once per session) and the real recordings folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fusion_data.synth.config import SynthConfig
+from fusion_data.synth.recorder import SynthSummary, synthesize
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL_DATA = ROOT.parent / "shared" / "data" / "real"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    """``../shared/data/real`` beside the checkout; tests using it skip when it is absent."""
+    if not REAL_DATA.is_dir():
+        pytest.skip("real recordings (../shared/data/real) are not available")
+    return REAL_DATA
+
+
+class RecordingFactory:
+    """Writes each distinct synthetic recording once per test session."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.cache: dict[str, SynthSummary] = {}
+
+    def __call__(self, **options: object) -> SynthSummary:
+        cfg = SynthConfig(**{"duration_s": 1.5, **options})
+        key = cfg.model_dump_json()
+        if key not in self.cache:
+            suffix = {"bag": ".bag", "mcap-ros1": ".mcap"}.get(cfg.format, "")
+            out = self.folder / f"rec{len(self.cache)}{suffix}"
+            self.cache[key] = synthesize(cfg, out)
+        return self.cache[key]
+
+
+@pytest.fixture(scope="session")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> RecordingFactory:
+    """``recording(format="mcap", scenario="LL", ...)`` -> SynthSummary of a 1.5 s recording (cached)."""
+    return RecordingFactory(tmp_path_factory.mktemp("recordings"))
