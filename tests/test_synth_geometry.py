@@ -90,7 +90,7 @@ def _good_frames(truth, need_lidar: bool):
     w, h = truth["image_size"]
     for frame in truth["frames"]:
         for obj in frame["objects"]:
-            if obj["class"] != "target" or not obj["visible"] or obj["visible_fraction"] < 0.9:
+            if obj["class"] != "target" or not obj["visible"] or (obj["visible_fraction"] or 0) < 0.9:
                 continue
             x0, y0, x1, y1 = obj["box"]
             if x0 < 1 or y0 < 1 or x1 > w - 2 or y1 > h - 2:
@@ -187,7 +187,7 @@ def test_rendered_target_pixels_lie_in_the_box():
         white = copy.deepcopy(world)
         for shape in white.bodies["target"][0]:
             shape.material = Material((1.0, 1.0, 1.0), shape.material.reflectivity)
-        cams = [CameraSim(RIG.camera, Scene(w), T_body_cam, seed, np.random.default_rng(0)) for w in (world, white)]
+        cams = [CameraSim(RIG.camera, Scene(w), T_body_cam, np.random.default_rng(0)) for w in (world, white)]
         truth = TruthRecorder(cams[0], invert(T_CAM_LIDAR), RIG.lidar.fov_deg, {})
         for t in (0.3, 1.1):
             with_t = cams[0].render(t, np.random.default_rng(7))

@@ -2,16 +2,19 @@
 
 One ray per pixel through the rig's camera model (lens distortion included,
 via OpenCV's undistortion of the pixel grid), against the same shapes the
-LiDAR sees. Each shape is only tested inside the image box of its bounding
-sphere, which keeps a 672x376 frame well under real time on one core.
+LiDAR sees. A depth pass tests each shape only inside the image box of its
+bounding box (compiled, ``kernels.depth_test``); a compiled shader
+(``shader.shade``) then evaluates surface and light per pixel: Lambert plus
+highlights under the scenario's sun, sky light and street lamp, with haze by
+day. The window around each UAV is traced again with 4 x 4 rays per pixel and
+averaged, so thin parts show as the partial pixels a real camera records.
+Last, the lamp's glow at night and a sensor model (gain, tone curve, read and
+shot noise, black level) that makes low light noisy and darkness nearly black
+but never zero.
 
-Shading is Lambert plus a Blinn-Phong highlight under the scenario's sun, sky
-light and street lamp, with aerial haze by day, the lamp's glow at night, and
-a sensor model (gain, tone curve, read and shot noise, black level) that makes
-low light noisy and darkness nearly black but never zero.
-
-Besides the image, a render returns the index of the shape seen in every
-pixel: the exact object masks the ground-truth boxes are made from.
+Besides the image, a render returns the index of the shape seen at every
+pixel and the supersampled traces of the UAV windows, from which the ground
+truth measures boxes.
 """
 
 from __future__ import annotations
@@ -22,14 +25,20 @@ import cv2
 import numpy as np
 
 from fusion_data.rig import Camera as CameraConfig
+from fusion_data.synth import kernels, shader
 from fusion_data.synth.scene import GROUND, NO_HIT, Scene
-from fusion_data.synth.shapes import INTERSECT, NORMAL, Shape
-from fusion_data.synth.textures import lit_windows, surface_albedo
+from fusion_data.synth.shapes import Shape
+from fusion_data.synth.textures import surface_noise_image
 
-HAZE_M = 350.0
 #: Rays per pixel along each axis in the windows around the UAVs.
 SUPERSAMPLE = 4
+#: A UAV window larger than this (pixels) is traced at one ray per pixel, not supersampled.
+MAX_FINE_PIXELS = 60_000
+#: Nothing is seen closer than this to the camera centre along its axis (m).
+NEAR_M = 0.05
 _UNIT_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+#: The 12 edges of a box as pairs of :data:`_UNIT_CORNERS` indices (corners one bit apart).
+_BOX_EDGES = np.array([(i, i ^ bit) for i in range(8) for bit in (1, 2, 4) if i < i ^ bit])
 
 
 @dataclass
@@ -53,10 +62,8 @@ class Grid:
     def points(self) -> tuple[np.ndarray, np.ndarray]:
         """Image coordinates (u, v) of every sample, each (rows, cols)."""
         s = self.scale
-        j = np.arange(self.w * s)
-        i = np.arange(self.h * s)
-        u = self.x0 + (j + 0.5) / s - 0.5
-        v = self.y0 + (i + 0.5) / s - 0.5
+        u = self.x0 + (np.arange(self.w * s) + 0.5) / s - 0.5
+        v = self.y0 + (np.arange(self.h * s) + 0.5) / s - 0.5
         return np.meshgrid(u, v)
 
     def window(self, box: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
@@ -72,16 +79,17 @@ class Grid:
 
 @dataclass
 class Trace:
-    """What the rays of a grid hit: depth, shape index and the surface terms shading needs."""
+    """What the rays of a grid hit: world directions, distance and shape index per sample.
+
+    ``silhouette`` (UAV windows only) marks the samples that see the UAV
+    when nothing is in the way.
+    """
 
     grid: Grid
-    rays: np.ndarray  # world directions (rows, cols, 3)
+    rays: np.ndarray
     depth: np.ndarray
     index: np.ndarray
-    albedo: np.ndarray
-    normal: np.ndarray
-    specular: np.ndarray
-    emission: np.ndarray
+    silhouette: np.ndarray | None = None
 
 
 @dataclass
@@ -92,8 +100,7 @@ class Render:
         bgr: the image (H, W, 3) uint8, OpenCV channel order.
         shape: index of the shape seen at each pixel centre (-1 sky, 0 ground).
         depth: distance along each pixel's ray (m).
-        fine: per UAV, the supersampled trace of the window around it; the
-            ground truth measures boxes and coverage there, to 1/scale pixel.
+        fine: per UAV in view, the supersampled trace of the window around it.
     """
 
     bgr: np.ndarray
@@ -152,22 +159,23 @@ class CameraSim:
         cam: the rig's camera config (model, size).
         scene: the numbered world.
         T_body_cam: 4x4 pose of the camera optical frame on the body.
-        seed: texture seed (textures are fixed per shape for the whole recording).
         noise_rng: draws the bank of sensor noise that frames take their noise from.
     """
 
-    def __init__(self, cam: CameraConfig, scene: Scene, T_body_cam: np.ndarray, seed: int,
+    def __init__(self, cam: CameraConfig, scene: Scene, T_body_cam: np.ndarray,
                  noise_rng: np.random.Generator) -> None:
         self.cam = cam
         self.scene = scene
         self.T_body_cam = T_body_cam
-        self.seed = seed
         self.W, self.H = cam.width, cam.height
         v, u = np.mgrid[0 : self.H, 0 : self.W].astype(np.float64)
         self.rays = pixel_rays(cam, u.ravel(), v.ravel()).reshape(self.H, self.W, 3).astype(np.float32)
-        self.focal = float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
+        self.pixel_angle = 1.0 / float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
         self.corner_slope = float(np.abs(self.rays[..., :2] / self.rays[..., 2:3]).max())
         self.distorted = bool(np.any(cam.distortion[1]))
+        self.table = scene.table.rows(np.arange(len(scene.shapes)))  # own copy: body rows move per frame
+        self.light = shader.pack_lighting(scene.world.lighting)
+        self.noise_image = surface_noise_image()
         # Gaussian noise for two frames; each frame reads a window at a random offset.
         # Drawing 750k normals per frame would cost a tenth of the frame budget.
         n = self.H * self.W * 3
@@ -196,16 +204,23 @@ class CameraSim:
         """Pixel window (x0, y0, x1, y1), end exclusive, containing the image of a shape.
 
         ``corners_cam`` are the 8 corners of the shape's local bounding box in
-        the camera frame; their projection bounds the shape's projection
-        whenever all lie in front of the camera.
+        the camera frame. The part of the box in front of the near plane is a
+        convex polytope whose vertices are the corners in front plus the points
+        where the box's edges cross the plane; their projections bound the
+        shape's image, also for shapes beside or partly behind the camera.
         """
         z = corners_cam[:, 2]
-        if z.max() <= 0.0:
+        if z.max() <= NEAR_M:
             return None
-        if z.min() <= 0.05:
-            return 0, 0, self.W, self.H
-        sx = corners_cam[:, 0] / z
-        sy = corners_cam[:, 1] / z
+        front = corners_cam[z > NEAR_M]
+        if len(front) < 8:
+            a, b = corners_cam[_BOX_EDGES[:, 0]], corners_cam[_BOX_EDGES[:, 1]]
+            za, zb = a[:, 2], b[:, 2]
+            cross = (za - NEAR_M) * (zb - NEAR_M) < 0
+            f = ((NEAR_M - za[cross]) / (zb[cross] - za[cross]))[:, None]
+            front = np.concatenate([front, a[cross] + f * (b[cross] - a[cross])])
+        sx = front[:, 0] / front[:, 2]
+        sy = front[:, 1] / front[:, 2]
         if sx.min() > self.corner_slope or sx.max() < -self.corner_slope:
             return None
         if sy.min() > self.corner_slope or sy.max() < -self.corner_slope:
@@ -222,179 +237,75 @@ class CameraSim:
         return x0, y0, x1, y1
 
     def render(self, t: float, rng: np.random.Generator) -> Render:
-        """Render the frame at recording time ``t`` (s); ``rng`` draws the sensor noise.
-
-        The whole image is traced with one ray per pixel; the window around each
-        UAV is traced again with SUPERSAMPLE x SUPERSAMPLE rays per pixel and
-        averaged, so thin parts (rotor disks seen edge-on, arms, legs) show as
-        the partial pixels a real camera records.
-        """
+        """Render the frame at recording time ``t`` (s); ``rng`` draws the sensor noise."""
         T_wc = self.camera_pose(t)
-        boxes = self._shape_boxes(t, T_wc)
+        boxes = self._place(t, T_wc)
         full = self._trace(Grid(0, 0, self.W, self.H), self.rays, T_wc, boxes)
-        radiance = self._shade(T_wc[:3, 3].astype(np.float32), full)
+        radiance = self._shade(T_wc, full)
         fine: dict[str, Trace] = {}
         for name, shape_ids in self.scene.body_range.items():
             parts = [b for b in boxes if b[0] in shape_ids]
             if not parts:
                 continue
-            x0 = max(min(b[4][0] for b in parts) - 1, 0)
-            y0 = max(min(b[4][1] for b in parts) - 1, 0)
-            x1 = min(max(b[4][2] for b in parts) + 1, self.W)
-            y1 = min(max(b[4][3] for b in parts) + 1, self.H)
-            grid = Grid(x0, y0, x1 - x0, y1 - y0, SUPERSAMPLE)
+            x0 = max(min(b[2][0] for b in parts) - 1, 0)
+            y0 = max(min(b[2][1] for b in parts) - 1, 0)
+            x1 = min(max(b[2][2] for b in parts) + 1, self.W)
+            y1 = min(max(b[2][3] for b in parts) + 1, self.H)
+            scale = SUPERSAMPLE if (x1 - x0) * (y1 - y0) <= MAX_FINE_PIXELS else 1
+            grid = Grid(x0, y0, x1 - x0, y1 - y0, scale)
             u, v = grid.points()
             rays = pixel_rays(self.cam, u.ravel(), v.ravel()).reshape(*grid.shape, 3).astype(np.float32)
-            near = [b for b in boxes if b[4][0] < x1 and b[4][2] > x0 and b[4][1] < y1 and b[4][3] > y0]
-            trace = self._trace(grid, rays, T_wc, near)
-            sub = self._shade(T_wc[:3, 3].astype(np.float32), trace)
-            s = SUPERSAMPLE
-            radiance[y0:y1, x0:x1] = sub.reshape(y1 - y0, s, x1 - x0, s, 3).mean(axis=(1, 3))
+            near = [b for b in boxes if b[2][0] < x1 and b[2][2] > x0 and b[2][1] < y1 and b[2][3] > y0]
+            trace = self._trace(grid, rays, T_wc, near, silhouette_of=shape_ids)
+            sub = self._shade(T_wc, trace)
+            radiance[y0:y1, x0:x1] = sub.reshape(y1 - y0, scale, x1 - x0, scale, 3).mean(axis=(1, 3))
             fine[name] = trace
         radiance = self._lamp_glow(T_wc, full.depth, radiance)
         return Render(self._sensor(radiance, rng), full.index.astype(np.int32), full.depth, fine)
 
-    def _shape_boxes(self, t: float, T_wc: np.ndarray) -> list[tuple]:
-        """(index, shape, R_world_shape, t_world_shape, pixel box) of every shape that may be in view."""
+    def _place(self, t: float, T_wc: np.ndarray) -> list[tuple[int, Shape, tuple[int, int, int, int]]]:
+        """Put every shape at its pose of time ``t`` (into the shape table); (index, shape, pixel box) of those in view."""
         R_wc, o = T_wc[:3, :3], T_wc[:3, 3]
         out = []
         for k, shape, R_ws, t_ws in self.placed_shapes(t):
+            self.table.R[k], self.table.t[k] = R_ws, t_ws
             corners = (_UNIT_CORNERS * shape.size) @ R_ws.T + (t_ws - o)
             box = self._screen_box(corners @ R_wc)
             if box is not None:
-                out.append((k, shape, R_ws, t_ws, box))
+                out.append((k, shape, box))
         return out
 
-    def _trace(self, grid: Grid, rays_cam: np.ndarray, T_wc: np.ndarray, boxes: list[tuple]) -> Trace:
-        """Closest hit and surface terms for every sample of ``grid``.
-
-        A depth pass over the shapes (each only inside its pixel box) finds
-        the closest shape per sample; the samples are then grouped by shape
-        (one stable radix sort of the index image) and each shape evaluates
-        its texture and normal on its own samples only.
-        """
-        R_wc, o64 = T_wc[:3, :3], T_wc[:3, 3]
-        o = o64.astype(np.float32)
-        D = rays_cam @ R_wc.T.astype(np.float32)
+    def _trace(self, grid: Grid, rays_cam: np.ndarray, T_wc: np.ndarray, boxes: list[tuple],
+               silhouette_of: range | None = None) -> Trace:
+        """Closest shape and distance for every sample of ``grid`` (the depth pass)."""
+        o = T_wc[:3, 3]
+        D = np.ascontiguousarray(rays_cam @ T_wc[:3, :3].T.astype(np.float32))
         rows, cols = grid.shape
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = np.where((D[..., 2] < 0) & (o[2] > 0), -o[2] / D[..., 2], np.inf).astype(np.float32)
         index = np.where(np.isfinite(depth), GROUND, NO_HIT).astype(np.int16)
-
-        placed = {}
-        for k, shape, R_ws, t_ws, box in boxes:
+        silhouette = np.zeros((rows, cols), bool) if silhouette_of is not None else None
+        unmarked = np.zeros((1, 1), bool)
+        tab = self.table
+        for k, shape, box in boxes:
             win = grid.window(box)
             if win is None:
                 continue
             c0, r0, c1, r1 = win
-            R32 = R_ws.astype(np.float32)
-            o_l = (R_ws.T @ (o64 - t_ws)).astype(np.float32)
-            size = shape.size.astype(np.float32)
-            tt = INTERSECT[shape.kind](o_l, D[r0:r1, c0:c1].reshape(-1, 3) @ R32, size).reshape(r1 - r0, c1 - c0)
-            win_depth = depth[r0:r1, c0:c1]
-            closer = tt < win_depth
-            if closer.any():
-                win_depth[closer] = tt[closer]
-                index[r0:r1, c0:c1][closer] = k
-                placed[k] = (shape, R32, o_l, size)
+            mark = silhouette is not None and k in silhouette_of
+            kernels.depth_test(D, r0, r1, c0, c1, tab.R[k].T @ (o - tab.t[k]), tab.R[k], tab.size[k],
+                               int(tab.kind[k]), depth, index, k, silhouette if mark else unmarked, mark)
+        return Trace(grid, D, depth, index, silhouette)
 
-        n = rows * cols
-        flat_index = index.ravel()
-        order = np.argsort(flat_index, kind="stable")
-        starts = np.searchsorted(flat_index[order], np.arange(-1, len(self.scene.shapes) + 1))
-        D_flat = D.reshape(-1, 3)
-        depth_flat = depth.ravel()
-        albedo = np.zeros((n, 3), np.float32)
-        normal = np.zeros((n, 3), np.float32)
-        normal[:, 2] = 1.0
-        specular = np.zeros(n, np.float32)
-        emission = np.zeros((n, 3), np.float32)
-
-        pix = order[starts[GROUND + 1] : starts[GROUND + 2]]
-        if len(pix):
-            tg = depth_flat[pix]
-            dg = D_flat[pix]
-            xy = o[:2] + tg[:, None] * dg[:, :2]
-            # footprint of a sample on the ground: between t/f across and t/(f cos) along the ray
-            footprint = tg / (self.focal * grid.scale * np.sqrt(np.maximum(np.abs(dg[:, 2]), 0.02)))
-            albedo[pix] = self.scene.world.ground.sample(xy, footprint)
-
-        lit_fraction = self.scene.world.lighting.lit_windows
-        for k, (shape, R32, o_l, size) in placed.items():
-            pix = order[starts[k + 1] : starts[k + 2]]
-            if not len(pix):
-                continue
-            p_l = o_l + depth_flat[pix, None] * (D_flat[pix] @ R32)
-            n_l = NORMAL[shape.kind](p_l, size)
-            m = shape.material
-            albedo[pix] = surface_albedo(m, shape.kind, p_l, n_l, self.seed + k)
-            normal[pix] = n_l @ R32.T
-            specular[pix] = m.specular
-            if m.emission > 0:
-                emission[pix] = m.emission * np.asarray(m.color, np.float32)
-            if m.texture == "windows" and lit_fraction > 0:
-                lit = lit_windows(p_l, n_l, m.scale, lit_fraction, self.seed + k)
-                emission[pix[lit]] += np.array([0.5, 0.38, 0.2], np.float32)
-        hw3 = (rows, cols, 3)
-        return Trace(grid, D, depth, index, albedo.reshape(hw3), normal.reshape(hw3),
-                     specular.reshape(rows, cols), emission.reshape(hw3))
-
-    def _shade(self, o: np.ndarray, tr: Trace) -> np.ndarray:
-        """Radiance (rows, cols, 3) of a trace: sky where nothing was hit, lit surfaces elsewhere."""
-        light = self.scene.world.lighting
-        D, depth, index = tr.rays, tr.depth, tr.index
-        albedo, n, specular, emission = tr.albedo, tr.normal, tr.specular, tr.emission
-        sky = index == NO_HIT
-        amb = (0.6 + 0.4 * n[..., 2])[..., None] * light.ambient.astype(np.float32)
-        col = albedo * amb
-        shiny = np.nonzero((specular > 0) & ~sky)
-        view = -D[shiny]
-        if np.any(light.sun > 0):
-            sun_dir = light.sun_dir.astype(np.float32)
-            ndl = np.maximum(n @ sun_dir, 0)
-            col += albedo * ndl[..., None] * light.sun.astype(np.float32)
-            h = sun_dir + view
-            h /= np.linalg.norm(h, axis=1, keepdims=True)
-            ns = n[shiny]
-            hi = specular[shiny] * np.maximum(np.einsum("ij,ij->i", ns, h), 0) ** 48 * (ndl[shiny] > 0)
-            col[shiny] += hi[:, None] * light.sun.astype(np.float32)
-        if light.lamp_pos is not None:
-            dep = np.where(sky, 0, depth)[..., None]
-            L = light.lamp_pos.astype(np.float32) - (o + dep * D)
-            dist2 = np.maximum(np.einsum("...i,...i->...", L, L), 0.25)
-            L /= np.sqrt(dist2)[..., None]
-            ndl = np.maximum(np.einsum("...i,...i->...", n, L), 0)
-            lamp = light.lamp.astype(np.float32)
-            col += albedo * (ndl / dist2)[..., None] * lamp
-            Ls = L[shiny]
-            h = Ls + view
-            h /= np.linalg.norm(h, axis=1, keepdims=True)
-            # a broad glossy lobe: the lamp's reflection on shells and rotors makes the
-            # target stand out at night, as the paper observes for its LL subset
-            glint = specular[shiny] * np.maximum(np.einsum("ij,ij->i", n[shiny], h), 0) ** 12
-            col[shiny] += (4.0 * glint * (ndl[shiny] > 0) / dist2[shiny])[:, None] * lamp
-        col += emission
-        if np.any(light.sun > 0):
-            fog = np.exp(-np.where(sky, 0, depth) / HAZE_M)[..., None]
-            col = col * fog + light.sky_horizon.astype(np.float32) * (1 - fog)
-        if sky.any():
-            col[sky] = self._sky(D[sky])
-        return col
-
-    def _sky(self, d: np.ndarray) -> np.ndarray:
-        light = self.scene.world.lighting
-        elev = np.clip(d[:, 2], 0, 1)
-        mix = np.sqrt(elev)[:, None]
-        col = light.sky_horizon * (1 - mix) + light.sky_zenith * mix
-        if light.clouds > 0:
-            tex = self.scene.world.sky_clouds
-            n = tex.shape[0]
-            az = (np.arctan2(d[:, 1], d[:, 0]) / (2 * np.pi) + 0.5) * n
-            ev = np.clip(elev * 4, 0, 0.999) * n
-            c = tex[ev.astype(int) % n, az.astype(int) % n]
-            cover = np.clip((c - (1 - light.clouds)) / max(light.clouds, 1e-3), 0, 1)[:, None]
-            col = col * (1 - 0.8 * cover) + 0.8 * cover * np.array([0.85, 0.86, 0.88])
-        return col.astype(np.float32)
+    def _shade(self, T_wc: np.ndarray, tr: Trace) -> np.ndarray:
+        """Radiance (rows, cols, 3) of a trace."""
+        out = np.empty(tr.rays.shape, np.float32)
+        g = self.scene.world.ground
+        tab = self.table
+        shader.shade(tr.rays, tr.depth, tr.index, T_wc[:3, 3], tab.kind, tab.R, tab.t, tab.size, tab.mat,
+                     self.noise_image, g.flat, g.sizes, g.offsets, g.metres, g.texel,
+                     self.pixel_angle / tr.grid.scale, self.scene.world.sky_clouds, self.light, out)
+        return out
 
     def _lamp_glow(self, T_wc: np.ndarray, depth: np.ndarray, radiance: np.ndarray) -> np.ndarray:
         """The bright halo around a visible street lamp head at night."""

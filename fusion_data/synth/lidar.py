@@ -85,7 +85,7 @@ class Mid40:
         k = np.arange(n)
         times = t0 + k * self.dt
         d_l = rosette_directions(times, self.fov_deg, self.phase)
-        R_wb, p_wb = self.detector.pose(times)
+        R_wb, p_wb = self.detector.pose_dense(times)
         R_bl = self.T_body_lidar[:3, :3]
         R_wl = R_wb @ R_bl
         o = p_wb + R_wb @ self.T_body_lidar[:3, 3]

@@ -8,8 +8,8 @@ poses imply. Velocities, angular rates and specific forces are central
 differences of these functions (h = 1 ms, errors far below sensor noise).
 
 Detector flights (the paper's experiments): ``hover`` with drift, ``line``
-back and forth, ``square`` (rounded corners) and ``circle`` around the
-target. The detector yaws to face the target with a slow oscillation, and in
+back and forth, ``square`` (corner to corner, stopping at each corner as a
+waypoint mission does) and ``circle`` around the target. The detector yaws to face the target with a slow oscillation, and in
 look-away windows turns far enough that the target leaves the image, which
 gives the background-only negatives each subset needs.
 """
@@ -52,6 +52,22 @@ class Motion:
         """(R_world_body (N, 3, 3), p_world_body (N, 3)) at times ``t``."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
         return self.rotation(t), self.position(t)
+
+    def pose_dense(self, t: np.ndarray, step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+        """Poses at many close times (the points of LiDAR scans), interpolated between exact poses ``step`` apart.
+
+        Linear interpolation of position and rotation matrix over 1 ms is exact
+        to well under a micrometre and a microradian for these smooth motions,
+        and costs a small fraction of evaluating the flight at every point.
+        """
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        k0 = np.floor(t.min() / step)
+        grid = (k0 + np.arange(int(np.ceil(t.max() / step) - k0) + 2)) * step
+        R, p = self.pose(grid)
+        f = t / step - k0
+        i = np.clip(np.floor(f).astype(np.int64), 0, len(grid) - 2)
+        a = (f - i)[:, None]
+        return R[i] * (1 - a)[:, :, None] + R[i + 1] * a[:, :, None], p[i] * (1 - a) + p[i + 1] * a
 
     def matrix(self, t: np.ndarray) -> np.ndarray:
         """T_world_body (N, 4, 4) at times ``t``."""
@@ -102,25 +118,26 @@ def _drift(rng: np.random.Generator, amplitude: float) -> PositionFn:
     return f
 
 
-def _rounded_square(half_side: float, corner: float, speed: float, phase: float) -> PositionFn:
-    """Constant-speed path around a square of side 2 * half_side with quarter-circle corners."""
-    a = half_side - corner
-    straight = 2 * a
-    arc = np.pi * corner / 2
-    perimeter = 4 * (straight + arc)
+def _square_waypoints(half_side: float, speed: float, phase: float) -> PositionFn:
+    """A square flown corner to corner as a waypoint mission: stop at each corner, accelerate, brake.
+
+    Each side follows the smootherstep profile s(x) = L (6x^5 - 15x^4 + 10x^3),
+    x = time / side time: speed and acceleration are zero at the corners and
+    continuous everywhere, so the attitude (which follows the acceleration)
+    turns smoothly and the gyro sees finite rates. ``speed`` is the mean speed
+    along a side (the peak is 15/8 of it).
+    """
+    side_len = 2 * half_side
+    side_time = side_len / speed
+    corners = half_side * np.array([[1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]])
 
     def f(t: np.ndarray) -> np.ndarray:
-        s = np.mod(phase * perimeter + speed * t, perimeter)
-        side = np.floor(s / (straight + arc)).astype(int)
-        u = s - side * (straight + arc)
-        on_line = u < straight
-        # side 0 runs along +y at x = +half_side, then turns; rotate by 90 degrees per side
-        local = np.empty((len(t), 2))
-        local[:, 0] = np.where(on_line, half_side, a + corner * np.cos((u - straight) / corner))
-        local[:, 1] = np.where(on_line, -a + u, a + corner * np.sin((u - straight) / corner))
-        ang = side * (np.pi / 2)
-        c, sn = np.cos(ang), np.sin(ang)
-        xy = np.stack([c * local[:, 0] - sn * local[:, 1], sn * local[:, 0] + c * local[:, 1]], axis=1)
+        tau = np.mod(phase * 4 * side_time + t, 4 * side_time)
+        side = np.minimum(np.floor(tau / side_time).astype(int), 3)
+        x = tau / side_time - side
+        frac = x * x * x * (10 + x * (6 * x - 15))
+        start, end = corners[side], corners[(side + 1) % 4]
+        xy = start + frac[:, None] * (end - start)
         return np.concatenate([xy, np.zeros((len(t), 1))], axis=1)
 
     return f
@@ -185,7 +202,7 @@ def detector_flight(kind: str, rng: np.random.Generator, target_home: np.ndarray
         def path(t: np.ndarray) -> np.ndarray:
             return start + np.sin(2 * np.pi * t / period)[:, None] * half * side
     elif kind == "square":
-        square = _rounded_square(d, 0.8, params.speed, rng.uniform())
+        square = _square_waypoints(d, params.speed, rng.uniform())
         centre = np.array([target_home[0], target_home[1], params.altitude])
 
         def path(t: np.ndarray) -> np.ndarray:

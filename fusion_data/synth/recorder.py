@@ -167,7 +167,7 @@ def _record(cfg: SynthConfig, rig: Rig, path: Path, final: Path, truth_file: Pat
     T_cam_lidar = rig.extrinsics.T_cam_lidar.matrix()
     T_lidar_cam = invert(T_cam_lidar)
     T_body_cam = T_body_lidar @ T_lidar_cam
-    camera = CameraSim(rig.camera, scene, T_body_cam, cfg.seed, r_noise)
+    camera = CameraSim(rig.camera, scene, T_body_cam, r_noise)
     lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg, rig.lidar.points_per_second, r_lidar)
     enc = MessageEncoder(profile_of(cfg.format))
     writer = open_writer(cfg.format, path, cfg.compression)

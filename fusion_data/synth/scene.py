@@ -16,13 +16,50 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fusion_data.synth.shapes import INTERSECT, NORMAL, Shape, ground_t, ray_sphere_candidates
+from fusion_data.synth import kernels
+from fusion_data.synth.shapes import Shape, ground_t, ray_sphere_candidates
+from fusion_data.synth.shader import TEXTURE
 from fusion_data.synth.world import World
 
 GROUND = 0
 NO_HIT = -1
 #: Livox reflectivity of the ground (grass, soil, asphalt are all dark to a 905 nm laser).
 GROUND_REFLECTIVITY = 12.0
+
+
+@dataclass
+class ShapeTable:
+    """The shapes as arrays, the form the compiled kernels take (row k = scene shape k).
+
+    Poses are relative to each shape's parent (the world, or its UAV body).
+    ``mat`` columns: r, g, b albedo, texture code, texture scale, specular,
+    emission, texture offset (a per-shape seed). Row 0, the ground, is unused.
+    """
+
+    kind: np.ndarray  # (S,) int64
+    R: np.ndarray  # (S, 3, 3) local -> parent
+    t: np.ndarray  # (S, 3) centre in the parent
+    size: np.ndarray  # (S, 3)
+    radius: np.ndarray  # (S,) bounding sphere around t
+    mat: np.ndarray  # (S, 8)
+
+    @classmethod
+    def build(cls, shapes: list[Shape | None], seed: int) -> ShapeTable:
+        n = len(shapes)
+        table = cls(np.zeros(n, np.int64), np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3)), np.ones((n, 3)),
+                    np.zeros(n), np.zeros((n, 8)))
+        for k, s in enumerate(shapes):
+            if s is None:
+                continue
+            m = s.material
+            table.kind[k] = kernels.KIND[s.kind]
+            table.R[k], table.t[k], table.size[k], table.radius[k] = s.R, s.t, s.size, s.radius
+            table.mat[k] = [*m.color, TEXTURE[m.texture], m.scale, m.specular, m.emission, seed + k]
+        return table
+
+    def rows(self, ids: np.ndarray) -> ShapeTable:
+        """A contiguous copy of some rows."""
+        return ShapeTable(self.kind[ids], self.R[ids], self.t[ids], self.size[ids], self.radius[ids], self.mat[ids])
 
 
 @dataclass
@@ -52,6 +89,8 @@ class Scene:
         self.body_radius = {
             name: max(np.linalg.norm(s.t) + s.radius for s in world.bodies[name][0]) for name in world.bodies
         }
+        self.table = ShapeTable.build(self.shapes, world.seed)
+        self.static_ids = np.array([k for k, o in enumerate(self.owner) if o == "world"], np.int32)
         self.reflectivity = np.array(
             [GROUND_REFLECTIVITY] + [s.material.reflectivity for s in self.shapes[1:]], dtype=np.float64  # type: ignore[union-attr]
         )
@@ -59,6 +98,10 @@ class Scene:
     def body_pose(self, name: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(R_world_body, p_world_body) of body ``name`` at ``times`` (s)."""
         return self.world.bodies[name][1].pose(times)
+
+    def body_pose_dense(self, name: str, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same at many close times (interpolated, see :meth:`Motion.pose_dense`)."""
+        return self.world.bodies[name][1].pose_dense(times)
 
     def cast(self, o: np.ndarray, d: np.ndarray, times: np.ndarray) -> Hits:
         """First hits of rays with origins ``o`` (N, 3), unit directions ``d`` (N, 3) at ``times`` (N,)."""
@@ -68,57 +111,42 @@ class Scene:
         cos_inc = np.abs(d[:, 2]).copy()
         if n == 0:
             return Hits(best, idx, cos_inc)
+        o = np.ascontiguousarray(o, dtype=np.float64)
+        d = np.ascontiguousarray(d, dtype=np.float64)
         # Cone culling: the batch's rays leave from near one point within a narrow
-        # cone (the LiDAR's field of view), so most shapes can be dropped with one
-        # test each before any per-ray work.
+        # cone (the LiDAR's field of view), so most shapes are dropped with one
+        # test each before the per-ray kernel runs.
         o_mean = o.mean(axis=0)
-        spread = float(np.linalg.norm(o - o_mean, axis=1).max())
+        spread = float(np.sqrt(((o - o_mean) ** 2).sum(axis=1).max()))
         axis = d.mean(axis=0)
         axis /= np.linalg.norm(axis)
         cone = float(np.arccos(np.clip((d @ axis).min(), -1.0, 1.0)))
-        for k, shape in enumerate(self.shapes):
-            if self.owner[k] != "world":
-                continue
-            to_c = shape.t - o_mean
-            dist = float(np.linalg.norm(to_c))
-            reach = shape.radius + spread
-            if dist > reach:
-                off_axis = float(np.arccos(np.clip(to_c @ axis / dist, -1.0, 1.0)))
-                if off_axis > cone + np.arcsin(reach / dist) + 1e-6:
-                    continue
-            cand = np.nonzero(ray_sphere_candidates(o, d, shape.t, shape.radius))[0]
-            if len(cand):
-                self._test(shape, k, o[cand] - shape.t, d[cand], cand, best, idx, cos_inc)
-        for name, rng in self.body_range.items():
+        ids = self.static_ids
+        tab = self.table
+        to_c = tab.t[ids] - o_mean
+        dist = np.linalg.norm(to_c, axis=1)
+        reach = tab.radius[ids] + spread
+        with np.errstate(invalid="ignore", divide="ignore"):
+            off_axis = np.arccos(np.clip((to_c @ axis) / dist, -1.0, 1.0))
+            limit = cone + np.arcsin(np.clip(reach / dist, 0.0, 1.0)) + 1e-6
+        self._cast(o, d, ids[(dist <= reach) | (off_axis <= limit)], best, idx, cos_inc)
+        for name, shape_ids in self.body_range.items():
             # cull with the body's bounding sphere at the middle time, padded for motion
-            mid = np.array([times[n // 2]]) if n else np.zeros(1)
-            _, p_mid = self.body_pose(name, mid)
+            _, p_mid = self.body_pose(name, np.array([times[n // 2]]))
             cand = np.nonzero(ray_sphere_candidates(o, d, p_mid[0], self.body_radius[name] + 0.3))[0]
             if not len(cand):
                 continue
-            R_b, p_b = self.body_pose(name, times[cand])
-            o_b = np.einsum("nji,nj->ni", R_b, o[cand] - p_b)  # R^T (o - p)
-            d_b = np.einsum("nji,nj->ni", R_b, d[cand])
-            for k in rng:
-                shape = self.shapes[k]
-                sub = np.nonzero(ray_sphere_candidates(o_b, d_b, shape.t, shape.radius))[0]
-                if len(sub):
-                    self._test(shape, k, o_b[sub] - shape.t, d_b[sub], cand[sub], best, idx, cos_inc)
+            R_b, p_b = self.body_pose_dense(name, times[cand])
+            o_b = np.ascontiguousarray(np.einsum("nji,nj->ni", R_b, o[cand] - p_b))  # R^T (o - p)
+            d_b = np.ascontiguousarray(np.einsum("nji,nj->ni", R_b, d[cand]))
+            b_best, b_idx, b_cos = best[cand], idx[cand], cos_inc[cand]
+            self._cast(o_b, d_b, np.array(shape_ids, np.int32), b_best, b_idx, b_cos)
+            best[cand], idx[cand], cos_inc[cand] = b_best, b_idx, b_cos
         return Hits(best, idx, cos_inc)
 
-    @staticmethod
-    def _test(shape: Shape, k: int, o_rel: np.ndarray, d_par: np.ndarray, rays: np.ndarray,
-              best: np.ndarray, idx: np.ndarray, cos_inc: np.ndarray) -> None:
-        """Intersect one shape (rays given relative to its centre, in its parent frame); keep closer hits."""
-        o_l = o_rel @ shape.R  # R^T o for row vectors
-        d_l = d_par @ shape.R
-        t = INTERSECT[shape.kind](o_l, d_l, shape.size)
-        closer = t < best[rays]
-        if not closer.any():
-            return
-        win = rays[closer]
-        best[win] = t[closer]
-        idx[win] = k
-        p_l = o_l[closer] + t[closer, None] * d_l[closer]
-        nrm = NORMAL[shape.kind](p_l, shape.size)
-        cos_inc[win] = np.abs(np.einsum("ij,ij->i", nrm, d_l[closer]))
+    def _cast(self, o: np.ndarray, d: np.ndarray, ids: np.ndarray, best: np.ndarray, idx: np.ndarray,
+              cos_inc: np.ndarray) -> None:
+        """Run the compiled cast against shapes ``ids`` (rays in those shapes' parent frame)."""
+        if len(ids):
+            t = self.table.rows(ids)
+            kernels.cast(o, d, t.kind, t.R, t.t, t.size, t.radius, ids, best, idx, cos_inc)

@@ -5,10 +5,13 @@ see exactly the same scene: boxes (buildings, walls, UAV bodies and arms),
 cylinders (tree trunks, poles, rotor disks) and ellipsoids (tree crowns,
 domes), each in its own local frame, plus the ground plane z = 0.
 
-Every intersection works on many rays at once: origins (N, 3) or (3,) and
-directions (N, 3) already in the shape's local frame; it returns the ray
-parameter t of the first entry into the shape (``inf`` for a miss or when the
-origin is inside the shape).
+The functions here are the vectorised numpy reference: every intersection
+works on many rays at once, origins (N, 3) or (3,) and directions (N, 3)
+already in the shape's local frame, and returns the ray parameter t of the
+first entry into the shape (``inf`` for a miss or when the origin is inside
+the shape). The sensors' hot loops run the same arithmetic compiled
+(``kernels.py``, checked against these in the tests); the ground truth uses
+these directly.
 """
 
 from __future__ import annotations

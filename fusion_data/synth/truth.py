@@ -82,22 +82,35 @@ class TruthRecorder:
                 continue
             uv = project(self.camera.cam, pts_cam)
             box_full = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-            n_full = self._coverage(t, T_wc, name, self._grid_around(box_full)).sum() / SUPERSAMPLE**2
-
             box = None
             n_visible = 0.0
             trace = render.fine.get(name)
+            g = trace.grid if trace is not None else None
+            n_full: float | None = None
+            if g is not None and box_full[0] > g.x0 - 0.5 and box_full[1] > g.y0 - 0.5 and \
+                    box_full[2] < g.x0 + g.w - 0.5 and box_full[3] < g.y0 + g.h - 0.5:
+                n_full = trace.silhouette.sum() / g.scale**2  # the whole UAV lies in the traced window
+            elif trace is not None:  # cut by the image border: count the silhouette outside it too
+                grid = self._grid_around(box_full)
+                if grid is not None:
+                    n_full = self._coverage(t, T_wc, name, grid).sum() / grid.scale**2
             if trace is not None:
                 seen = np.isin(trace.index, np.array(list(shapes_range)))
-                n_visible = float(seen.sum()) / SUPERSAMPLE**2
-                hidden = self._coverage(t, T_wc, name, trace.grid) & ~seen
+                n_visible = float(seen.sum()) / g.scale**2
+                hidden = trace.silhouette & ~seen
                 if n_visible and not hidden.any():
                     box = np.clip(box_full, -0.5, [w - 0.5, h - 0.5, w - 0.5, h - 0.5])
                 elif n_visible:
                     u, v = trace.grid.points()
-                    half = 0.5 / SUPERSAMPLE
+                    half = 0.5 / g.scale
                     box = np.array([u[seen].min() - half, v[seen].min() - half,
                                     u[seen].max() + half, v[seen].max() + half])
+            if trace is None:
+                fraction: float | None = 0.0  # not in the image
+            elif n_full is None:
+                fraction = None  # too close to the camera to measure
+            else:
+                fraction = round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0
             c_lidar = self.T_lidar_cam[:3, :3] @ centre_cam + self.T_lidar_cam[:3, 3]
             angle = float(np.degrees(np.arccos(np.clip(c_lidar[0] / np.linalg.norm(c_lidar), -1, 1))))
             objects.append({
@@ -107,7 +120,7 @@ class TruthRecorder:
                 "box": _round(box) if box is not None else None,
                 "box_full": _round(box_full),
                 "visible_pixels": round(n_visible, 3),
-                "visible_fraction": round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0,
+                "visible_fraction": fraction,
                 "in_lidar_fov": angle <= self.half_fov,
                 "lidar_angle_deg": round(angle, 3),
                 "lidar_points": int(lidar_points.get(name, 0)),
@@ -117,17 +130,20 @@ class TruthRecorder:
         self.frames.append({"index": index, "stamp_ns": int(stamp_ns), "objects": objects})
 
     @staticmethod
-    def _grid_around(box: np.ndarray) -> Grid:
-        """A supersampled grid over the pixels a box touches (image borders ignored)."""
+    def _grid_around(box: np.ndarray) -> Grid | None:
+        """A grid over the pixels a box touches (image borders ignored), supersampled as far as
+        1M samples allow; None for a box too large to count (a UAV right beside the camera)."""
         x0, y0 = int(np.floor(box[0] + 0.5)), int(np.floor(box[1] + 0.5))
         x1, y1 = int(np.floor(box[2] + 0.5)) + 1, int(np.floor(box[3] + 0.5)) + 1
-        return Grid(x0, y0, max(x1 - x0, 1), max(y1 - y0, 1), SUPERSAMPLE)
+        w, h = max(x1 - x0, 1), max(y1 - y0, 1)
+        for scale in (SUPERSAMPLE, 2, 1):
+            if w * h * scale * scale <= 1_000_000:
+                return Grid(x0, y0, w, h, scale)
+        return None
 
     def _coverage(self, t: float, T_wc: np.ndarray, name: str, grid: Grid) -> np.ndarray:
         """Which samples of ``grid`` see the UAV ``name`` when nothing else is in the way."""
         rows, cols = grid.shape
-        if rows * cols > 16_000_000:
-            return np.zeros((rows, cols), bool)
         u, v = grid.points()
         rays = pixel_rays(self.camera.cam, u.ravel(), v.ravel())
         D = rays @ T_wc[:3, :3].T
