@@ -1,11 +1,11 @@
-"""Draw one frame of each scenario with the LiDAR points projected over it: docs/synth-scenarios.png.
+"""Draw one frame of each scenario with the LiDAR points projected over it: docs/synth-scenarios.jpg.
 
 Records a short flight per scenario with ``fusion synth``'s library call,
 reads it back with rosbags, projects the last 0.2 s of LiDAR returns into the
 image with OpenCV (each point moved into the camera with the recorded poses
 of its own time) and draws the ground-truth box of the sidecar.
 
-    python docs/scenarios.py [--out docs/synth-scenarios.png] [--seed 3]
+    python docs/scenarios.py [--out docs/synth-scenarios.jpg] [--seed 3]
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ def frame_with_points(path: Path, truth: dict, frame_index: int, window_ns: int 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("synth-scenarios.png"))
+    ap.add_argument("--out", type=Path, default=Path(__file__).with_name("synth-scenarios.jpg"))
     ap.add_argument("--seed", type=int, default=3)
     args = ap.parse_args()
     tiles = []
@@ -101,7 +101,7 @@ def main() -> None:
             cv2.putText(img, scenario, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2)
             tiles.append(img)
     grid = np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])])
-    cv2.imwrite(str(args.out), grid)
+    cv2.imwrite(str(args.out), grid, [cv2.IMWRITE_JPEG_QUALITY, 92])
     print(f"wrote {args.out}")
 
 
