@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Literal
 
 import typer
 
@@ -77,27 +77,27 @@ def _human_bytes(n: int) -> str:
 
 @app.command()
 def synth(
-    out: Optional[Path] = typer.Argument(
+    out: Path | None = typer.Argument(
         None, help="Recording to write: NAME.bag, NAME.mcap (mcap-ros1) or a ROS2 bag folder. "
         "Default: data/<scenario>-<flight>-s<seed>[.bag]."),
-    scenario: Optional[Literal["GL", "LL", "CD", "GL-D"]] = typer.Option(None, "--scenario",
+    scenario: Literal["GL", "LL", "CD", "GL-D"] | None = typer.Option(None, "--scenario",
                                            help="Light: good light, low light, complete darkness, or GL with the "
                                            "distractor instead of the target.", show_default="GL"),
-    flight: Optional[Literal["hover", "line", "square", "circle"]] = typer.Option(None, "--flight",
+    flight: Literal["hover", "line", "square", "circle"] | None = typer.Option(None, "--flight",
                                          help="Detector flight.", show_default="hover"),
-    duration: Optional[float] = typer.Option(None, "--duration", help="Length in seconds.", show_default="10"),
-    fmt: Optional[Literal["bag", "mcap", "db3", "mcap-ros1"]] = typer.Option(None, "--format",
+    duration: float | None = typer.Option(None, "--duration", help="Length in seconds.", show_default="10"),
+    fmt: Literal["bag", "mcap", "db3", "mcap-ros1"] | None = typer.Option(None, "--format",
                                       help="bag: ROS1; mcap / db3: ROS2 bag folder (mcap or sqlite3 storage); "
                                       "mcap-ros1: bare MCAP file with the ros1 profile.", show_default="bag"),
-    lidar_msg: Optional[Literal["custom", "pointcloud2"]] = typer.Option(None, "--lidar-msg",
+    lidar_msg: Literal["custom", "pointcloud2"] | None = typer.Option(None, "--lidar-msg",
                                             help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
-    image: Optional[Literal["raw", "jpeg"]] = typer.Option(None, "--image",
+    image: Literal["raw", "jpeg"] | None = typer.Option(None, "--image",
                                         help="Image bgra8 or CompressedImage jpeg.", show_default="raw"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
-    rig: Optional[str] = typer.Option(None, "--rig", help="Rig preset name or YAML.", show_default="bit-mid40-zed2"),
-    layout: Optional[Literal["auto", "field", "street", "forest", "hangar"]] = typer.Option(None, "--layout",
+    seed: int | None = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
+    rig: str | None = typer.Option(None, "--rig", help="Rig preset name or YAML.", show_default="bit-mid40-zed2"),
+    layout: Literal["auto", "field", "street", "forest", "hangar"] | None = typer.Option(None, "--layout",
                                          help="Scene layout.", show_default="auto, from the seed"),
-    config: Optional[Path] = typer.Option(None, "--config", help="Synth YAML; options given here override it."),
+    config: Path | None = typer.Option(None, "--config", help="Synth YAML; options given here override it."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing recording."),
     show_config: bool = typer.Option(False, "--show-config", help="Print the resolved config as YAML and exit."),
 ) -> None:

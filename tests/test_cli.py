@@ -227,7 +227,6 @@ def test_help_defaults_match_the_config_defaults():
 def test_help_defaults_through_the_built_command():
     """The same check on the command as typer builds it (what ``--help`` renders)."""
     import typer
-
     from fusion_cli.cli import app
 
     command = typer.main.get_command(app)

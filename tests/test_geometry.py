@@ -14,7 +14,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fusion_data.preprocess.geometry import invert, make_T, quat_to_rot, rot_to_quat, rot_z, transform_points
+from fusion_data.preprocess.geometry import (
+    invert,
+    make_T,
+    quat_to_rot,
+    rot_to_quat,
+    rot_z,
+    transform_points,
+)
 
 SETTINGS = settings(max_examples=80, deadline=None)
 seeds = st.integers(0, 2**32 - 1)

@@ -12,25 +12,14 @@ import copy
 import cv2
 import numpy as np
 import pytest
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from readback import read_messages
 
-from fusion_data.ingest.typestore import LIVOX_CUSTOM_MSG_ROS1, LIVOX_CUSTOM_POINT_MSG
 from fusion_data.rig import load_rig
 from fusion_data.synth.truth import load_truth
 
 RIG = load_rig("bit-mid40-zed2")
 T_CAM_LIDAR = RIG.extrinsics.T_cam_lidar.matrix()
 T_BODY_LIDAR = RIG.extrinsics.T_body_lidar.matrix()
-
-
-def _store():
-    store = get_typestore(Stores.ROS1_NOETIC)
-    types = get_types_from_msg(LIVOX_CUSTOM_POINT_MSG, "livox_ros_driver/msg/CustomPoint")
-    types.update(get_types_from_msg(LIVOX_CUSTOM_MSG_ROS1, "livox_ros_driver/msg/CustomMsg"))
-    types.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    store.register(types)
-    return store
 
 
 def _quat_matrix(q: np.ndarray) -> np.ndarray:
@@ -68,14 +57,6 @@ class Poses:
         return _quat_matrix((1 - a) * self.q[i] + a * self.q[i + 1]), p
 
 
-def _load(path):
-    out: dict[str, list] = {}
-    with AnyReader([path], default_typestore=_store()) as reader:
-        for conn, _, raw in reader.messages():
-            out.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
-    return out
-
-
 def _stamp(msg) -> int:
     return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
 
@@ -83,7 +64,7 @@ def _stamp(msg) -> int:
 @pytest.fixture(scope="module")
 def hover(recording):
     s = recording(format="bag", duration_s=3.0, seed=11, flight="line")
-    return s, _load(s.path), load_truth(s.truth)
+    return s, read_messages(s.path), load_truth(s.truth)
 
 
 def _good_frames(truth, need_lidar: bool):
@@ -212,7 +193,7 @@ def test_rendered_target_pixels_lie_in_the_box():
 def test_ground_returns_lie_on_the_ground_with_a_moving_sensor(recording):
     """LiDAR points mapped to the world with per-point poses land on z = 0 within the range noise."""
     s = recording(format="bag", duration_s=2.0, flight="circle", seed=4, world={"layout": "field"})
-    data = _load(s.path)
+    data = read_messages(s.path)
     body = Poses(data[RIG.topics.pose])
     zs = []
     for msg in data[RIG.topics.lidar][5:-5]:

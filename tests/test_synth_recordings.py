@@ -7,10 +7,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from readback import reader_store
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from fusion_data.ingest.typestore import LIVOX_CUSTOM_MSG_ROS1, LIVOX_CUSTOM_MSG_ROS2, LIVOX_CUSTOM_POINT_MSG
 from fusion_data.rig import load_rig
 
 RIG = load_rig("bit-mid40-zed2")
@@ -18,25 +17,10 @@ LIVOX_MD5 = "e4d6829bdfe657cb6c21a746c86b21a6"
 LIVOX_POINT_MD5 = "109a3cc548bb1f96626be89a5008bd6d"
 
 
-def _reader_store(ros1: bool):
-    """A type store for AnyReader that knows the Livox messages (built here, not by the project)."""
-    if ros1:
-        store = get_typestore(Stores.ROS1_NOETIC)
-        types = get_types_from_msg(LIVOX_CUSTOM_POINT_MSG, "livox_ros_driver/msg/CustomPoint")
-        types.update(get_types_from_msg(LIVOX_CUSTOM_MSG_ROS1, "livox_ros_driver/msg/CustomMsg"))
-        types.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    else:
-        store = get_typestore(Stores.ROS2_HUMBLE)
-        types = get_types_from_msg(LIVOX_CUSTOM_POINT_MSG, "livox_ros_driver2/msg/CustomPoint")
-        types.update(get_types_from_msg(LIVOX_CUSTOM_MSG_ROS2, "livox_ros_driver2/msg/CustomMsg"))
-    store.register(types)
-    return store
-
-
 def _read(path: Path, ros1: bool) -> dict[str, list]:
     """topic -> list of (log time, header stamp ns, message) via AnyReader."""
     out: dict[str, list] = {}
-    with AnyReader([path], default_typestore=_reader_store(ros1)) as reader:
+    with AnyReader([path], default_typestore=reader_store(ros1)) as reader:
         for conn, log_ns, raw in reader.messages():
             msg = reader.deserialize(raw, conn.msgtype)
             stamp = None
@@ -91,12 +75,12 @@ def test_topics_types_counts_and_rates(recording, fmt, ros1):
 
 def test_ros1_md5_sums_are_the_drivers(recording):
     s = recording(format="bag")
-    with AnyReader([s.path], default_typestore=_reader_store(True)) as reader:
+    with AnyReader([s.path], default_typestore=reader_store(True)) as reader:
         md5 = {c.topic: c.digest for c in reader.connections}
         defs = {c.topic: c.msgdef.data for c in reader.connections}
     assert md5[RIG.topics.lidar] == LIVOX_MD5
     assert "MSG: livox_ros_driver/CustomPoint" in defs[RIG.topics.lidar]
-    store = _reader_store(True)
+    store = reader_store(True)
     assert store.generate_msgdef("livox_ros_driver/msg/CustomPoint")[1] == LIVOX_POINT_MD5
     assert md5[RIG.topics.camera] == "060021388200f6f0f447d0fcd9c64743"  # sensor_msgs/Image
 
@@ -230,7 +214,7 @@ def test_same_seed_same_payloads_other_seed_differs(tmp_path):
     payloads = []
     for name, seed in [("a", 4), ("b", 4), ("c", 5)]:
         s = synthesize(SynthConfig(duration_s=0.4, seed=seed, format="mcap"), tmp_path / name)
-        with AnyReader([s.path], default_typestore=_reader_store(False)) as reader:
+        with AnyReader([s.path], default_typestore=reader_store(False)) as reader:
             payloads.append([(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()])
     assert payloads[0] == payloads[1]
     assert payloads[0] != payloads[2]

@@ -4,43 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+from readback import read_messages
 
-from fusion_data.ingest.typestore import LIVOX_CUSTOM_MSG_ROS1, LIVOX_CUSTOM_POINT_MSG
 from fusion_data.rig import load_rig
 from fusion_data.synth.truth import load_truth
 
 RIG = load_rig("bit-mid40-zed2")
 
 
-def _store():
-    store = get_typestore(Stores.ROS1_NOETIC)
-    types = get_types_from_msg(LIVOX_CUSTOM_POINT_MSG, "livox_ros_driver/msg/CustomPoint")
-    types.update(get_types_from_msg(LIVOX_CUSTOM_MSG_ROS1, "livox_ros_driver/msg/CustomMsg"))
-    types.update(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
-    store.register(types)
-    return store
-
-
 def _images(path) -> list[np.ndarray]:
-    out = []
-    with AnyReader([path], default_typestore=_store()) as reader:
-        conns = [c for c in reader.connections if c.topic == RIG.topics.camera]
-        for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            out.append(np.asarray(msg.data).reshape(msg.height, msg.width, 4)[..., :3])
-    return out
+    msgs = read_messages(path, topics={RIG.topics.camera})[RIG.topics.camera]
+    return [np.asarray(m.data).reshape(m.height, m.width, 4)[..., :3] for m in msgs]
 
 
 def _reflectivity(path) -> np.ndarray:
-    vals = []
-    with AnyReader([path], default_typestore=_store()) as reader:
-        conns = [c for c in reader.connections if c.topic == RIG.topics.lidar]
-        for conn, _, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            vals += [p.reflectivity for p in msg.points if (p.x, p.y, p.z) != (0.0, 0.0, 0.0)]
-    return np.array(vals, float)
+    msgs = read_messages(path, topics={RIG.topics.lidar})[RIG.topics.lidar]
+    return np.array([p.reflectivity for m in msgs for p in m.points if (p.x, p.y, p.z) != (0.0, 0.0, 0.0)], float)
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ checked in the tests).
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from typing import Literal
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -61,7 +61,7 @@ LIVOX_ROS2 = "livox_ros_driver2/msg/CustomMsg"
 Profile = Literal["ros1", "ros2"]
 
 
-@lru_cache(maxsize=None)
+@cache
 def typestore(profile: Profile) -> Typestore:
     """The type store for ``ros1`` (Noetic) or ``ros2`` (Humble) recordings, Livox and TF included."""
     if profile == "ros1":

@@ -38,7 +38,7 @@ def _box(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
             t1, t2 = t2, t1
         tmin = max(tmin, t1)
         tmax = min(tmax, t2)
-    if tmax >= tmin and tmin > T_MIN:
+    if tmax >= tmin > T_MIN:
         return tmin
     return _INF
 

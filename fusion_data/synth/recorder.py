@@ -40,7 +40,14 @@ from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.encode import CUSTOM_POINT_ROS1, LIVOX_PC2_DTYPE, MessageEncoder
 from fusion_data.synth.lidar import Mid40
 from fusion_data.synth.scene import Scene
-from fusion_data.synth.truth import BOX_CONVENTION, CLASSES, TRUTH_FORMAT, TRUTH_VERSION, TruthRecorder, truth_path
+from fusion_data.synth.truth import (
+    BOX_CONVENTION,
+    CLASSES,
+    TRUTH_FORMAT,
+    TRUTH_VERSION,
+    TruthRecorder,
+    truth_path,
+)
 from fusion_data.synth.world import build_world
 from fusion_data.synth.writers import open_writer, profile_of
 
@@ -132,7 +139,8 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
         shutil.rmtree(staging)
     staging.mkdir()
     try:
-        summary = _record(cfg, rig, staging / out.name, out, staging / truth_file.name, progress)
+        recorder = _Recorder(cfg, rig, staging / out.name, out)
+        summary = recorder.run(staging / truth_file.name, progress, out.name)
         # the recording first, its sidecar last: a sidecar never exists without its recording
         _commit(staging / out.name, out)
         _commit(staging / truth_file.name, truth_file)
@@ -157,231 +165,247 @@ def _commit(src: Path, dst: Path) -> None:
     shutil.rmtree(old) if old.is_dir() else old.unlink()
 
 
-def _record(cfg: SynthConfig, rig: Rig, path: Path, final: Path, truth_file: Path, progress: bool) -> SynthSummary:
-    """Record into ``path`` and write the sidecar to ``truth_file`` (both in the staging folder)."""
-    seq = np.random.SeedSequence([cfg.seed, 0x5EED])
-    r_time, r_cam, r_lidar, r_imu, r_noise = (np.random.default_rng(s) for s in seq.spawn(5))
-    world = build_world(cfg.scenario, cfg.flight, cfg.seed, cfg.world.layout, cfg.world.look_away_fraction)
-    scene = Scene(world)
-    T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
-    T_cam_lidar = rig.extrinsics.T_cam_lidar.matrix()
-    T_lidar_cam = invert(T_cam_lidar)
-    T_body_cam = T_body_lidar @ T_lidar_cam
-    camera = CameraSim(rig.camera, scene, T_body_cam, r_noise)
-    lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg, rig.lidar.points_per_second, r_lidar)
-    enc = MessageEncoder(profile_of(cfg.format))
-    writer = open_writer(cfg.format, path, cfg.compression)
-    t0_ns = cfg.start_time_ns
-    dur = cfg.duration_s
-    fr = rig.frames
-    tp = rig.topics
+class _Recorder:
+    """One recording in progress: the world, the sensors, the streams and the write heap."""
 
-    def stamp(t: float) -> int:
-        return t0_ns + int(round(t * NS))
+    def __init__(self, cfg: SynthConfig, rig: Rig, path: Path, final: Path) -> None:
+        self.cfg, self.rig = cfg, rig
+        seq = np.random.SeedSequence([cfg.seed, 0x5EED])
+        r_time, self.r_cam, r_lidar, self.r_imu, r_noise = (np.random.default_rng(s) for s in seq.spawn(5))
+        self.world = build_world(cfg.scenario, cfg.flight, cfg.seed, cfg.world.layout, cfg.world.look_away_fraction)
+        scene = Scene(self.world)
+        self.T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
+        self.T_lidar_cam = invert(rig.extrinsics.T_cam_lidar.matrix())
+        self.camera = CameraSim(rig.camera, scene, self.T_body_lidar @ self.T_lidar_cam, r_noise)
+        self.lidar = Mid40(scene, self.world.detector, self.T_body_lidar, rig.lidar.fov_deg,
+                           rig.lidar.points_per_second, r_lidar)
+        self.enc = MessageEncoder(profile_of(cfg.format))
+        self.writer = open_writer(cfg.format, path, cfg.compression)
+        self.heap: list[tuple[int, int, object, bytes]] = []
+        self.order = 0
+        self.points_per_scan = int(round(rig.lidar.points_per_second / rig.lidar.scan_rate_hz))
+        # which UAV each shape belongs to (-1: the world), to count LiDAR returns per UAV
+        self.body_names = list(self.world.bodies)
+        self.body_of_shape = np.full(len(scene.owner), -1)
+        for b, name in enumerate(self.body_names):
+            self.body_of_shape[list(scene.body_range[name])] = b
+        self.recent_hits: deque[tuple[float, np.ndarray]] = deque()
+        self._open_streams(r_time)
+        header = {
+            "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "recording": final.name,
+            "scenario": cfg.scenario, "seed": cfg.seed, "flight": cfg.flight, "layout": self.world.layout,
+            "dark_background": self.world.flight["dark_background"], "classes": list(CLASSES),
+            "uavs": sorted(self.world.bodies), "camera_topic": self.topics["camera"],
+            "image_size": [rig.camera.width, rig.camera.height], "box_convention": BOX_CONVENTION,
+            "start_time_ns": cfg.start_time_ns,
+            "flight_params": {k: v for k, v in self.world.flight.items() if k != "dark_background"},
+            "config": cfg.model_dump(mode="json"), "rig": rig.model_dump(mode="json"),
+        }
+        self.truth = TruthRecorder(self.camera, self.T_lidar_cam, rig.lidar.fov_deg, header)
 
-    # -- topics ------------------------------------------------------------------------
-    if cfg.image == "raw":
-        cam_topic, cam_type = tp.camera, "sensor_msgs/msg/Image"
-    else:
-        cam_topic, cam_type = tp.camera.rstrip("/") + "/compressed", "sensor_msgs/msg/CompressedImage"
-    lidar_type = enc.livox_type if cfg.lidar_msg == "custom" else "sensor_msgs/msg/PointCloud2"
-    tf_h = writer.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched=True)
-    streams: dict[str, _Stream] = {}
-    cam_times = _stamps(r_time, rig.camera.rate_hz, dur, 0.5 / rig.camera.rate_hz, 3e-4)
-    streams["camera"] = _Stream(writer.add_topic(cam_topic, cam_type, sensor=True), cam_times, (0.025, 0.035), r_time)
-    info_h = writer.add_topic(tp.camera_info, "sensor_msgs/msg/CameraInfo") if tp.camera_info else None
-    scan_period = 1.0 / rig.lidar.scan_rate_hz
-    scan_times = _stamps(r_time, rig.lidar.scan_rate_hz, dur - scan_period + 1e-9, 0.0, 0.0)
-    streams["lidar"] = _Stream(writer.add_topic(tp.lidar, lidar_type, sensor=True), scan_times,
-                               (scan_period + 0.001, scan_period + 0.003), r_time)
-    pose_times = _stamps(r_time, cfg.rates.pose_hz, dur, 0.0, 2e-4)
-    streams["pose"] = _Stream(writer.add_topic(tp.pose, "geometry_msgs/msg/PoseStamped"), pose_times,
-                              (0.001, 0.004), r_time)
-    if tp.velocity:
-        streams["velocity"] = _Stream(writer.add_topic(tp.velocity, "geometry_msgs/msg/TwistStamped"),
-                                      pose_times, (0.001, 0.004), r_time)
-    if tp.imu:
-        streams["imu"] = _Stream(writer.add_topic(tp.imu, "sensor_msgs/msg/Imu", sensor=True),
-                                 _stamps(r_time, cfg.rates.imu_hz, dur, 0.0, 1e-4), (0.0005, 0.002), r_time)
-    mocap_topics = {"target": tp.target_pose, "distractor": tp.distractor_pose}
-    for name in world.bodies:
-        if mocap_topics[name]:
-            streams[f"mocap:{name}"] = _Stream(
-                writer.add_topic(mocap_topics[name], "geometry_msgs/msg/PoseStamped"),
-                _stamps(r_time, cfg.rates.mocap_hz, dur, 0.0, 0.0), (0.002, 0.005), r_time)
+    def _open_streams(self, r_time: np.random.Generator) -> None:
+        """Register the topics and draw every stream's sample times and transport latencies."""
+        cfg, rig, tp, dur = self.cfg, self.rig, self.rig.topics, self.cfg.duration_s
+        w = self.writer
+        raw = cfg.image == "raw"
+        cam_topic = tp.camera if raw else tp.camera.rstrip("/") + "/compressed"
+        cam_type = "sensor_msgs/msg/Image" if raw else "sensor_msgs/msg/CompressedImage"
+        lidar_type = self.enc.livox_type if cfg.lidar_msg == "custom" else "sensor_msgs/msg/PointCloud2"
+        scan_period = 1.0 / rig.lidar.scan_rate_hz
+        pose_times = _stamps(r_time, cfg.rates.pose_hz, dur, 0.0, 2e-4)
+        self.topics = {"camera": cam_topic, "lidar": tp.lidar, "pose": tp.pose, "/tf_static": "/tf_static"}
+        self.tf = w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched=True)
+        self.streams: dict[str, _Stream] = {
+            "camera": _Stream(w.add_topic(cam_topic, cam_type, sensor=True),
+                              _stamps(r_time, rig.camera.rate_hz, dur, 0.5 / rig.camera.rate_hz, 3e-4),
+                              (0.025, 0.035), r_time),
+            "lidar": _Stream(w.add_topic(tp.lidar, lidar_type, sensor=True),
+                             _stamps(r_time, rig.lidar.scan_rate_hz, dur - scan_period + 1e-9, 0.0, 0.0),
+                             (scan_period + 0.001, scan_period + 0.003), r_time),
+            "pose": _Stream(w.add_topic(tp.pose, "geometry_msgs/msg/PoseStamped"), pose_times, (0.001, 0.004),
+                            r_time),
+        }
+        self.info = w.add_topic(tp.camera_info, "sensor_msgs/msg/CameraInfo") if tp.camera_info else None
+        if self.info is not None:
+            self.topics["camera_info"] = tp.camera_info
+        if tp.velocity:  # mavros publishes the body velocity on the pose's clock
+            self.streams["velocity"] = _Stream(w.add_topic(tp.velocity, "geometry_msgs/msg/TwistStamped"),
+                                               pose_times, (0.001, 0.004), r_time)
+            self.topics["velocity"] = tp.velocity
+        if tp.imu:
+            self.streams["imu"] = _Stream(w.add_topic(tp.imu, "sensor_msgs/msg/Imu", sensor=True),
+                                          _stamps(r_time, cfg.rates.imu_hz, dur, 0.0, 1e-4), (0.0005, 0.002), r_time)
+            self.topics["imu"] = tp.imu
+        for name in self.world.bodies:
+            topic = {"target": tp.target_pose, "distractor": tp.distractor_pose}[name]
+            if topic:
+                self.streams[f"mocap:{name}"] = _Stream(w.add_topic(topic, "geometry_msgs/msg/PoseStamped"),
+                                                        _stamps(r_time, cfg.rates.mocap_hz, dur, 0.0, 0.0),
+                                                        (0.002, 0.005), r_time)
+                self.topics[f"mocap:{name}"] = topic
 
-    header = {
-        "format": TRUTH_FORMAT, "version": TRUTH_VERSION, "recording": final.name,
-        "scenario": cfg.scenario, "seed": cfg.seed, "flight": cfg.flight, "layout": world.layout,
-        "dark_background": world.flight["dark_background"], "classes": list(CLASSES),
-        "uavs": sorted(world.bodies), "camera_topic": cam_topic, "image_size": [rig.camera.width, rig.camera.height],
-        "box_convention": BOX_CONVENTION, "start_time_ns": t0_ns,
-        "flight_params": {k: v for k, v in world.flight.items() if k != "dark_background"},
-        "config": cfg.model_dump(mode="json"), "rig": rig.model_dump(mode="json"),
-    }
-    truth = TruthRecorder(camera, T_lidar_cam, rig.lidar.fov_deg, header)
+    # -- the write heap -----------------------------------------------------------------
+    def stamp(self, t: float) -> int:
+        """Recording time (s) -> clock (ns)."""
+        return self.cfg.start_time_ns + int(round(t * NS))
 
-    heap: list[tuple[int, int, object, bytes]] = []
-    order = 0
+    def push(self, log_ns: int, handle: object, data: bytes) -> None:
+        heapq.heappush(self.heap, (log_ns, self.order, handle, data))
+        self.order += 1
 
-    def push(log_ns: int, handle: object, data: bytes) -> None:
-        nonlocal order
-        heapq.heappush(heap, (log_ns, order, handle, data))
-        order += 1
+    def flush(self, before_ns: int) -> None:
+        """Write every waiting message logged before ``before_ns`` (no later window can log earlier)."""
+        while self.heap and self.heap[0][0] < before_ns:
+            log_ns, _, handle, data = heapq.heappop(self.heap)
+            self.writer.write(handle, log_ns, data)
 
-    def flush(before_ns: int) -> None:
-        while heap and heap[0][0] < before_ns:
-            log_ns, _, handle, data = heapq.heappop(heap)
-            writer.write(handle, log_ns, data)
+    # -- the streams ---------------------------------------------------------------------
+    def static_tf(self) -> None:
+        fr, t0 = self.rig.frames, self.cfg.start_time_ns
+        T_bl, T_lc = self.T_body_lidar, self.T_lidar_cam
+        self.push(t0, self.tf, self.enc.tf_message(t0, [
+            (fr.body, fr.lidar, T_bl[:3, 3], rot_to_quat(T_bl[:3, :3])),
+            (fr.lidar, fr.camera, T_lc[:3, 3], rot_to_quat(T_lc[:3, :3])),
+        ]))
 
-    q_bl = rot_to_quat(T_body_lidar[:3, :3])
-    q_lc = rot_to_quat(T_lidar_cam[:3, :3])
-    push(t0_ns, tf_h, enc.tf_message(t0_ns, [
-        (fr.body, fr.lidar, T_body_lidar[:3, 3], q_bl),
-        (fr.lidar, fr.camera, T_lidar_cam[:3, 3], q_lc),
-    ]))
-    model, D = rig.camera.distortion
-    pts_per_scan = int(round(rig.lidar.points_per_second / rig.lidar.scan_rate_hz))
-    recent_hits: deque[tuple[float, dict[str, int]]] = deque()
-    body_names = list(world.bodies)
-    body_id = np.full(len(scene.owner), -1)
-    for b, name in enumerate(body_names):
-        body_id[list(scene.body_range[name])] = b
-    frames_with_target = 0
+    def lidar_scans(self, t_end: float) -> None:
+        """All scans starting before ``t_end``: one cast for the window, then one message per scan."""
+        s, n, fid = self.streams["lidar"], self.points_per_scan, self.rig.frames.lidar
+        idx = s.take(t_end)
+        if not len(idx):
+            return
+        pts = self.lidar.measure(float(s.times[idx[0]]), n * len(idx))
+        for j, i in enumerate(idx):
+            sl = slice(j * n, (j + 1) * n)
+            ts = self.stamp(s.times[i])
+            offsets = pts.offset_ns[sl] - pts.offset_ns[sl][0]
+            if self.cfg.lidar_msg == "custom":
+                arr = np.zeros(n, CUSTOM_POINT_ROS1)
+                arr["offset_time"] = offsets
+                arr["reflectivity"] = pts.reflectivity[sl]
+            else:
+                arr = np.zeros(n, LIVOX_PC2_DTYPE)
+                arr["intensity"] = pts.reflectivity[sl]
+                arr["timestamp"] = ts + offsets.astype(np.float64)
+            arr["x"], arr["y"], arr["z"] = pts.xyz[sl, 0], pts.xyz[sl, 1], pts.xyz[sl, 2]
+            arr["tag"], arr["line"] = pts.tag[sl], pts.line[sl]
+            if self.cfg.lidar_msg == "custom":
+                data = self.enc.livox_custom(ts, fid, s.count, ts, arr)
+            else:
+                data = self.enc.pointcloud2(ts, fid, s.count, arr)
+            self.push(ts + int(s.lat[i] * NS), s.handle, data)
+            s.count += 1
+            body = self.body_of_shape[pts.shape[sl][pts.shape[sl] >= 0]]
+            self.recent_hits.append((float(s.times[i]), np.bincount(body[body >= 0], minlength=len(self.body_names))))
 
-    n_windows = int(np.ceil(dur / WINDOW_S))
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    def _poses(self, key: str, motion: object, t_end: float, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """PoseStamped messages of ``motion`` for stream ``key``; returns (times, indices) taken."""
+        s = self.streams[key]
+        idx = s.take(t_end)
+        tt = s.times[idx]
+        if len(idx):
+            R, p = motion.pose(tt)  # type: ignore[attr-defined]
+            q = rot_to_quat(R)
+            for j, i in enumerate(idx):
+                ts = self.stamp(tt[j])
+                self.push(ts + int(s.lat[i] * NS), s.handle, self.enc.pose_stamped(ts, frame_id, s.count, p[j], q[j]))
+                s.count += 1
+        return tt, idx
 
-        bar = tqdm(total=n_windows, unit="win", desc=f"synth {final.name}", leave=False)
-    try:
-        for w in range(n_windows):
-            t_end = min((w + 1) * WINDOW_S, dur + 1e-9)
-            # LiDAR: all scans of the window in one cast, then one message per scan
-            s = streams["lidar"]
-            idx = s.take(t_end)
-            if len(idx):
-                pts = lidar.measure(float(s.times[idx[0]]), pts_per_scan * len(idx))
-                for j, i in enumerate(idx):
-                    sl = slice(j * pts_per_scan, (j + 1) * pts_per_scan)
-                    ts = stamp(s.times[i])
-                    offsets = pts.offset_ns[sl] - pts.offset_ns[sl][0]
-                    if cfg.lidar_msg == "custom":
-                        arr = np.zeros(pts_per_scan, CUSTOM_POINT_ROS1)
-                        arr["offset_time"] = offsets
-                        arr["x"], arr["y"], arr["z"] = pts.xyz[sl, 0], pts.xyz[sl, 1], pts.xyz[sl, 2]
-                        arr["reflectivity"], arr["tag"], arr["line"] = pts.reflectivity[sl], pts.tag[sl], pts.line[sl]
-                        data = enc.livox_custom(ts, fr.lidar, s.count, ts, arr)
-                    else:
-                        arr = np.zeros(pts_per_scan, LIVOX_PC2_DTYPE)
-                        arr["x"], arr["y"], arr["z"] = pts.xyz[sl, 0], pts.xyz[sl, 1], pts.xyz[sl, 2]
-                        arr["intensity"] = pts.reflectivity[sl]
-                        arr["tag"], arr["line"] = pts.tag[sl], pts.line[sl]
-                        arr["timestamp"] = ts + offsets.astype(np.float64)
-                        data = enc.pointcloud2(ts, fr.lidar, s.count, arr)
-                    push(ts + int(s.lat[i] * NS), s.handle, data)
-                    s.count += 1
-                    hit_body = body_id[pts.shape[sl][pts.shape[sl] >= 0]]
-                    counts = np.bincount(hit_body[hit_body >= 0], minlength=len(body_names))
-                    recent_hits.append((float(s.times[i]), dict(zip(body_names, counts.tolist()))))
-
-            # pose, velocity (same clock as the pose), IMU, motion capture
-            s = streams["pose"]
+    def navigation(self, t_end: float) -> None:
+        """mavros pose and body velocity, IMU, and the motion-capture poses of the UAVs."""
+        det, fr = self.world.detector, self.rig.frames
+        tt, idx = self._poses("pose", det, t_end, fr.world)
+        if "velocity" in self.streams and len(idx):
+            sv = self.streams["velocity"]
+            sv.take(t_end)
+            R, _ = det.pose(tt)
+            v_body = np.einsum("nji,nj->ni", R, det.velocity(tt))
+            w_body = det.angular_velocity_body(tt)
+            for j, i in enumerate(idx):
+                ts = self.stamp(tt[j])
+                self.push(ts + int(sv.lat[i] * NS), sv.handle,
+                          self.enc.twist_stamped(ts, fr.body, sv.count, v_body[j], w_body[j]))
+                sv.count += 1
+        if "imu" in self.streams:
+            s = self.streams["imu"]
             idx = s.take(t_end)
             if len(idx):
                 tt = s.times[idx]
-                R, p = world.detector.pose(tt)
+                R, _ = det.pose(tt)
                 q = rot_to_quat(R)
+                gyro = det.angular_velocity_body(tt) + self.r_imu.normal(0, 0.002, (len(tt), 3))
+                acc = det.specific_force_body(tt) + self.r_imu.normal(0, 0.02, (len(tt), 3))
                 for j, i in enumerate(idx):
-                    ts = stamp(tt[j])
-                    push(ts + int(s.lat[i] * NS), s.handle, enc.pose_stamped(ts, fr.world, s.count, p[j], q[j]))
+                    ts = self.stamp(tt[j])
+                    self.push(ts + int(s.lat[i] * NS), s.handle,
+                              self.enc.imu(ts, fr.body, s.count, q[j], gyro[j], acc[j]))
                     s.count += 1
-                if "velocity" in streams:
-                    sv = streams["velocity"]
-                    sv.take(t_end)
-                    v_world = world.detector.velocity(tt)
-                    v_body = np.einsum("nji,nj->ni", R, v_world)
-                    w_body = world.detector.angular_velocity_body(tt)
-                    for j, i in enumerate(idx):
-                        ts = stamp(tt[j])
-                        push(ts + int(sv.lat[i] * NS), sv.handle,
-                             enc.twist_stamped(ts, fr.body, sv.count, v_body[j], w_body[j]))
-                        sv.count += 1
-            if "imu" in streams:
-                s = streams["imu"]
-                idx = s.take(t_end)
-                if len(idx):
-                    tt = s.times[idx]
-                    R, _ = world.detector.pose(tt)
-                    q = rot_to_quat(R)
-                    gyro = world.detector.angular_velocity_body(tt) + r_imu.normal(0, 0.002, (len(tt), 3))
-                    acc = world.detector.specific_force_body(tt) + r_imu.normal(0, 0.02, (len(tt), 3))
-                    for j, i in enumerate(idx):
-                        ts = stamp(tt[j])
-                        push(ts + int(s.lat[i] * NS), s.handle, enc.imu(ts, fr.body, s.count, q[j], gyro[j], acc[j]))
-                        s.count += 1
-            for name, (_, motion) in world.bodies.items():
-                key = f"mocap:{name}"
-                if key not in streams:
-                    continue
-                s = streams[key]
-                idx = s.take(t_end)
-                if len(idx):
-                    tt = s.times[idx]
-                    R, p = motion.pose(tt)
-                    q = rot_to_quat(R)
-                    for j, i in enumerate(idx):
-                        ts = stamp(tt[j])
-                        push(ts + int(s.lat[i] * NS), s.handle, enc.pose_stamped(ts, fr.world, s.count, p[j], q[j]))
-                        s.count += 1
+        for name, (_, motion) in self.world.bodies.items():
+            if f"mocap:{name}" in self.streams:
+                self._poses(f"mocap:{name}", motion, t_end, fr.world)
 
-            # camera frames (and their CameraInfo)
-            s = streams["camera"]
-            for i in s.take(t_end):
-                t = float(s.times[i])
-                ts = stamp(t)
-                render = camera.render(t, r_cam)
-                log = ts + int(s.lat[i] * NS)
-                if cfg.image == "raw":
-                    bgra = cv2.cvtColor(render.bgr, cv2.COLOR_BGR2BGRA)
-                    data = enc.image(ts, fr.camera, s.count, bgra, "bgra8")
-                else:
-                    ok, jpg = cv2.imencode(".jpg", render.bgr, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-                    data = enc.compressed_image(ts, fr.camera, s.count, jpg.tobytes(), "bgr8; jpeg compressed bgr8")
-                push(log, s.handle, data)
-                if info_h is not None:
-                    push(log + 10_000, info_h, enc.camera_info(ts, fr.camera, s.count, rig.camera.width,
-                                                                rig.camera.height, rig.camera.K, D, model))
-                while recent_hits and recent_hits[0][0] < t - 0.1:
-                    recent_hits.popleft()
-                lidar_counts = {n: sum(c[n] for tt_, c in recent_hits if tt_ <= t) for n in body_names}
-                truth.add_frame(s.count, ts, t, render, lidar_counts)
-                frames_with_target += any(o["class"] == "target" and o["visible"] for o in truth.frames[-1]["objects"])
-                s.count += 1
+    def camera_frames(self, t_end: float) -> None:
+        """Render, encode and log each frame before ``t_end`` with its CameraInfo and ground truth."""
+        s, cam, fid = self.streams["camera"], self.rig.camera, self.rig.frames.camera
+        model, D = cam.distortion
+        for i in s.take(t_end):
+            t = float(s.times[i])
+            ts = self.stamp(t)
+            render = self.camera.render(t, self.r_cam)
+            log = ts + int(s.lat[i] * NS)
+            if self.cfg.image == "raw":
+                data = self.enc.image(ts, fid, s.count, cv2.cvtColor(render.bgr, cv2.COLOR_BGR2BGRA), "bgra8")
+            else:
+                ok, jpg = cv2.imencode(".jpg", render.bgr, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
+                if not ok:
+                    raise RuntimeError("OpenCV could not encode a JPEG frame")
+                data = self.enc.compressed_image(ts, fid, s.count, jpg.tobytes(), "bgr8; jpeg compressed bgr8")
+            self.push(log, s.handle, data)
+            if self.info is not None:
+                self.push(log + 10_000, self.info,
+                          self.enc.camera_info(ts, fid, s.count, cam.width, cam.height, cam.K, D, model))
+            # LiDAR returns on each UAV in the 0.1 s before the frame
+            while self.recent_hits and self.recent_hits[0][0] < t - 0.1:
+                self.recent_hits.popleft()
+            hits = sum((c for tt, c in self.recent_hits if tt <= t), np.zeros(len(self.body_names), np.int64))
+            self.truth.add_frame(s.count, ts, t, render, dict(zip(self.body_names, hits.tolist())))
+            s.count += 1
 
-            flush(stamp(t_end))
+    def run(self, truth_file: Path, progress: bool, label: str) -> SynthSummary:
+        """Record the whole duration window by window, then finish the file and the sidecar."""
+        dur = self.cfg.duration_s
+        n_windows = int(np.ceil(dur / WINDOW_S))
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_windows, unit="win", desc=f"synth {label}", leave=False)
+        try:
+            self.static_tf()
+            for w in range(n_windows):
+                t_end = min((w + 1) * WINDOW_S, dur + 1e-9)
+                self.lidar_scans(t_end)
+                self.navigation(t_end)
+                self.camera_frames(t_end)
+                self.flush(self.stamp(t_end))
+                if bar is not None:
+                    bar.update(1)
+            self.flush(2**63 - 1)
+            self.writer.close()
+        except BaseException:
+            self.writer.abort()
+            raise
+        finally:
             if bar is not None:
-                bar.update(1)
-        flush(2**63 - 1)
-        writer.close()
-    except BaseException:
-        if bar is not None:
-            bar.close()
-        raise
-    if bar is not None:
-        bar.close()
-    truth.write(truth_file)
-    counts = {cam_topic: streams["camera"].count, tp.lidar: streams["lidar"].count, tp.pose: streams["pose"].count,
-              "/tf_static": 1}
-    if info_h is not None:
-        counts[tp.camera_info] = streams["camera"].count
-    for key, topic in (("velocity", tp.velocity), ("imu", tp.imu)):
-        if key in streams:
-            counts[topic] = streams[key].count
-    for name in world.bodies:
-        if f"mocap:{name}" in streams:
-            counts[mocap_topics[name]] = streams[f"mocap:{name}"].count
-    return SynthSummary(path=final, truth=truth_file, format=cfg.format, duration_s=dur, counts=counts, bytes=0,
-                        wall_s=0.0, layout=world.layout, frames_with_target=frames_with_target,
-                        frames=streams["camera"].count)
+                bar.close()
+        self.truth.write(truth_file)
+        counts = {self.topics[k]: st.count for k, st in self.streams.items()}
+        if self.info is not None:
+            counts[self.topics["camera_info"]] = self.streams["camera"].count
+        counts["/tf_static"] = 1
+        frames = self.truth.frames
+        with_target = sum(any(o["class"] == "target" and o["visible"] for o in f["objects"]) for f in frames)
+        return SynthSummary(path=Path(), truth=truth_file, format=self.cfg.format, duration_s=dur, counts=counts,
+                            bytes=0, wall_s=0.0, layout=self.world.layout, frames_with_target=with_target,
+                            frames=len(frames))

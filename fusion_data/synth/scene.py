@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion_data.synth import kernels
-from fusion_data.synth.shapes import Shape, ground_t, ray_sphere_candidates
 from fusion_data.synth.shader import TEXTURE
+from fusion_data.synth.shapes import Shape, ground_t, ray_sphere_candidates
 from fusion_data.synth.world import World
 
 GROUND = 0

@@ -16,6 +16,7 @@ atlas, the surface noise image, and the lighting packed by
 from __future__ import annotations
 
 import math
+
 import numba
 import numpy as np
 

@@ -15,7 +15,6 @@ import cv2
 import numpy as np
 
 
-
 def fractal_image(rng: np.random.Generator, size: int, beta: float = 2.0, max_cycles: float | None = None) -> np.ndarray:
     """Seamlessly tileable fractal noise (size, size) in [0, 1].
 

@@ -22,7 +22,15 @@ from typing import Any
 
 import numpy as np
 
-from fusion_data.synth.camera import SUPERSAMPLE, CameraSim, Grid, Render, pixel_rays, project, shape_surface_points
+from fusion_data.synth.camera import (
+    SUPERSAMPLE,
+    CameraSim,
+    Grid,
+    Render,
+    pixel_rays,
+    project,
+    shape_surface_points,
+)
 from fusion_data.synth.shapes import INTERSECT
 
 TRUTH_FORMAT = "fusion-synth-truth"
@@ -38,8 +46,7 @@ def truth_path(recording: Path) -> Path:
     """The sidecar path of a recording: ``flight.bag`` / ``flight/`` / ``flight.mcap`` -> ``flight.truth.json``."""
     name = recording.name
     for suffix in (".bag", ".mcap"):
-        if name.endswith(suffix):
-            name = name[: -len(suffix)]
+        name = name.removesuffix(suffix)
     return recording.with_name(name + ".truth.json")
 
 

@@ -10,10 +10,18 @@ definitions for ROS1, type hashes and QoS for ROS2) comes from the type store.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Protocol
 
-from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag1 import Writer as Ros1Writer
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
@@ -49,6 +57,9 @@ class RecordingWriter(Protocol):
     def close(self) -> None:
         """Finish the file (indexes, metadata)."""
 
+    def abort(self) -> None:
+        """Release the file after a failure, without finishing it (the caller discards it)."""
+
 
 class Ros1BagWriter:
     """ROS1 .bag (format 2.0), optionally with lz4 or bz2 chunk compression."""
@@ -70,6 +81,9 @@ class Ros1BagWriter:
     def close(self) -> None:
         self._w.close()
 
+    def abort(self) -> None:
+        self._w.abort()
+
 
 class Ros2BagWriter:
     """ROS2 bag directory (metadata.yaml + one storage file), mcap or sqlite3 storage."""
@@ -89,6 +103,11 @@ class Ros2BagWriter:
 
     def close(self) -> None:
         self._w.close()
+
+    def abort(self) -> None:
+        # rosbags' ROS2 writer has no abort; closing releases the storage file, which is discarded
+        with contextlib.suppress(Exception):
+            self._w.close()
 
 
 class McapRos1Writer:
@@ -125,6 +144,9 @@ class McapRos1Writer:
 
     def close(self) -> None:
         self._w.finish()
+        self._file.close()
+
+    def abort(self) -> None:
         self._file.close()
 
 
