@@ -127,6 +127,52 @@ def synth(
     _say(f"  ground truth: {summary.truth} ({summary.frames_with_target} of {summary.frames} frames show the target)")
 
 
+bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",
+                    no_args_is_help=True)
+app.add_typer(bench, name="bench")
+
+
+def _single_thread() -> None:
+    """Pin numpy's BLAS and OpenCV to one thread (before numpy is first imported)."""
+    import os
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+@bench.command("preprocess")
+def bench_preprocess(
+    repeats: int = typer.Option(20, "--repeats", min=1, help="Timed runs per method (medians are reported)."),
+    k: int = typer.Option(40, "--k", min=1, help="Scans accumulated per frame."),
+    kernel: int = typer.Option(5, "--kernel", help="Up-sampling window l (odd)."),
+    seed: int = typer.Option(0, "--seed", help="Synthetic world seed."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """The paper's Table I on this machine: pc_pre per up-sampling method, one thread."""
+    _single_thread()
+    import dataclasses
+    import json
+    import os
+    import platform
+
+    import cv2
+
+    from fusion_data.preprocess.benchmark import format_table, peak_memory_mb, run_table1
+
+    cv2.setNumThreads(1)
+    rows = run_table1(repeats=repeats, k=k, kernel=kernel, seed=seed)
+    peak = peak_memory_mb(k, seed)
+    if as_json:
+        meta = {"k": k, "kernel": kernel, "repeats": repeats, "seed": seed, "machine": platform.processor()
+                or platform.machine(), "cpus": os.cpu_count(), "threads": 1, "peak_memory_mb": peak}
+        typer.echo(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        return
+    typer.echo(f"pc_pre, k = {k} scans, l = {kernel}, 672x376, synthetic Mid-40 frame; {repeats} runs per method, "
+               "median (IQR), one thread")
+    typer.echo(format_table(rows))
+    typer.echo(f"peak memory of one pc_pre (discretized 0.1): {peak:.1f} MB")
+
+
 def main() -> None:
     """Console entry point: runs the app, turning library errors into one line and exit status 2."""
     from fusion_data.errors import FusionError

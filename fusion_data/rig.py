@@ -121,10 +121,36 @@ class Lidar(StrictModel):
 
 
 class Transform(StrictModel):
-    """A rigid transform ``T_a_b`` as rotation ``R`` (3x3, rows) and translation ``t`` (metres)."""
+    """A rigid transform ``T_a_b`` as rotation ``R`` (3x3, rows) and translation ``t`` (metres).
+
+    ``T_cam_lidar`` may instead be given as ``P``, the 3x4 LiDAR-to-image
+    projection matrix K [R | t] the authors' code stores; R and t are then
+    taken from its decomposition (and its K must match the camera's).
+    """
 
     R: list[list[float]] = Field(default_factory=lambda: np.eye(3).tolist())
     t: list[float] = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    P: list[list[float]] | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_form(cls, data: object) -> object:
+        if isinstance(data, dict) and data.get("P") is not None:
+            # a dumped config carries the defaults of R and t beside P: those do not count
+            R, t = data.get("R"), data.get("t")
+            if (R is not None and not np.array_equal(np.asarray(R, float), np.eye(3))) or \
+                    (t is not None and np.any(np.asarray(t, float))):
+                raise ValueError("give either R and t, or P, not both")
+        return data
+
+    @field_validator("P")
+    @classmethod
+    def _check_projection(cls, P: list[list[float]] | None) -> list[list[float]] | None:
+        if P is not None:
+            from fusion_data.preprocess.camera import decompose_projection
+
+            decompose_projection(np.asarray(P, dtype=float))  # raises on a bad matrix
+        return P
 
     @field_validator("R")
     @classmethod
@@ -150,6 +176,10 @@ class Transform(StrictModel):
 
     def matrix(self) -> np.ndarray:
         """4x4 homogeneous matrix; R is projected onto the nearest rotation (SVD)."""
+        if self.P is not None:
+            from fusion_data.preprocess.camera import decompose_projection
+
+            return decompose_projection(np.asarray(self.P, dtype=float))[1]
         u, _, vt = np.linalg.svd(np.asarray(self.R, dtype=float))
         T = np.eye(4)
         T[:3, :3] = u @ vt
@@ -183,6 +213,18 @@ class Rig(StrictModel):
     lidar: Lidar = Field(default_factory=Lidar)
     extrinsics: Extrinsics
     time_offsets: TimeOffsets = Field(default_factory=TimeOffsets)
+
+    @model_validator(mode="after")
+    def _projection_matches_camera(self) -> Rig:
+        P = self.extrinsics.T_cam_lidar.P
+        if P is not None:
+            from fusion_data.preprocess.camera import decompose_projection
+
+            K = decompose_projection(np.asarray(P, dtype=float))[0]
+            if np.abs(K - self.camera.K).max() > 1e-3 * max(1.0, float(np.abs(self.camera.K).max())):
+                raise ValueError(f"extrinsics.T_cam_lidar.P implies K = {np.round(K, 3).tolist()}, "
+                                 f"but the camera has K = {np.round(self.camera.K, 3).tolist()}")
+        return self
 
 
 def load_rig(name_or_path: str | Path) -> Rig:

@@ -1,4 +1,4 @@
-"""Rigid-body geometry on numpy arrays, vectorised over many poses.
+"""Rigid-body geometry on numpy arrays, vectorised over many poses: SE(3), quaternions, interpolation.
 
 Conventions (DESIGN.md section 3): ``T_a_b`` is a 4x4 matrix mapping points
 from frame b into frame a; points are (N, 3) rows; quaternions are in ROS's
@@ -124,3 +124,44 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     if T.ndim == 2:
         return p @ T[:3, :3].T + T[:3, 3]
     return np.einsum("nij,nj->ni", T[:, :3, :3], p) + T[:, :3, 3]
+
+
+def compose(*transforms: np.ndarray) -> np.ndarray:
+    """Product of transforms left to right: ``compose(T_a_b, T_b_c) = T_a_c`` (stacks broadcast)."""
+    out = np.asarray(transforms[0], dtype=np.float64)
+    for T in transforms[1:]:
+        out = out @ np.asarray(T, dtype=np.float64)
+    return out
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions (x, y, z, w), (..., 4), at fractions ``a`` (...).
+
+    Takes the short way round (q and -q are the same rotation) and falls back
+    to normalised linear interpolation where the two are nearly equal, where
+    slerp's formula loses precision.
+    """
+    q0 = np.asarray(q0, dtype=np.float64)
+    q1 = np.asarray(q1, dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin = np.sin(theta)
+    near = sin < 1e-9
+    safe = np.where(near, 1.0, sin)
+    w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / safe)
+    w1 = np.where(near, a, np.sin(a * theta) / safe)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def interpolate(T0: np.ndarray, T1: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Poses between ``T0`` and ``T1`` (..., 4, 4) at fractions ``a``: linear translation, slerp rotation."""
+    T0 = np.asarray(T0, dtype=np.float64)
+    T1 = np.asarray(T1, dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)
+    q = slerp(rot_to_quat(T0[..., :3, :3]), rot_to_quat(T1[..., :3, :3]), a)
+    t = T0[..., :3, 3] + a[..., None] * (T1[..., :3, 3] - T0[..., :3, 3])
+    return make_T(quat_to_rot(q), t)
