@@ -16,10 +16,9 @@ Invalid points are dropped and counted: NaN or infinite coordinates, and the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-
-import math
 
 import numba
 import numpy as np
@@ -92,6 +91,10 @@ def accumulate(scans: Sequence[Scan], trajectory: PoseTrajectory, T_body_lidar: 
         missing = [s.stamp_ns for s in scans if s.offsets_ns is None]
         if missing:
             raise InputError(f"scan at {missing[0]} ns has no per-point times: cannot deskew")
+        for scan, n in zip(scans, sizes):
+            if len(scan.offsets_ns) != n:  # type: ignore[arg-type]
+                raise InputError(f"scan at {scan.stamp_ns} ns: {len(scan.offsets_ns)} per-point times "  # type: ignore[arg-type]
+                                 f"for {n} points")
         times = np.repeat(stamps, sizes) + np.concatenate([np.asarray(s.offsets_ns, np.int64) for s in scans])
         usable = np.isfinite(points).all(axis=1) & np.any(points != 0, axis=1)
         T = np.zeros((len(points), 4, 4))

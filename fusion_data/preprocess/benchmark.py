@@ -208,8 +208,8 @@ def peak_memory_mb(k: int = 40, seed: int = 0, gamma: float = 0.1) -> float:
 def format_table(rows: list[Row]) -> str:
     """Markdown table of :func:`run_table1`'s rows."""
     lines = [
-        "| method | up-sampling ms (IQR) | pc_pre ms (IQR) | x original | x original (numpy) | mean deviation "
-        "| same mask | paper pc_pre ms (Jetson NX) |",
+        ("| method | up-sampling ms (IQR) | pc_pre ms (IQR) | x original | x original (numpy) | mean deviation "
+         "| same mask | paper pc_pre ms (Jetson NX) |"),
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:

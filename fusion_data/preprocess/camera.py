@@ -25,9 +25,8 @@ LiDAR would otherwise paint all over the picture.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import cv2
 import numba
@@ -111,6 +110,9 @@ class CameraModel:
         if distortion_model == "plumb_bob" or (distortion_model == "" and not D.any()):
             if len(D) not in (0, 4, 5, 8):
                 raise InputError(f"{source}: plumb_bob takes 5 coefficients, got {len(D)}")
+            if D[5:].any():
+                raise InputError(f"{source}: plumb_bob has 5 coefficients, but D[5:] = {D[5:].tolist()} is not zero "
+                                 "(use rational_polynomial for 8)")
             d = np.zeros(8)
             d[: len(D)] = D
             if not d[4:].any():

@@ -105,7 +105,8 @@ def upsample(uv: np.ndarray, xyz: np.ndarray, width: int, height: int,
     half = params.kernel // 2
     # the pixels any window can reach: the accumulators cover only that box (a LiDAR's view is a
     # small part of the image), which keeps them in cache
-    x0, y0, x1, y1 = _inside(uv, xyz, width, height, half, keep)
+    # (rounding to gamma can move a discretized window's centre by one pixel: one pixel of margin)
+    x0, y0, x1, y1 = _inside(uv, xyz, width, height, half + (params.method == "discretized"), keep)
     out = np.zeros((height, width, 3), np.float32)
     valid = np.zeros((height, width), np.bool_)
     if x1 <= x0:
