@@ -9,13 +9,13 @@ calibration (../shared/data/real/lidar_camera_pair).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import pytest
+from readback import load_lidar_camera_pair
 
 from fusion_data.errors import ConfigError, InputError
 from fusion_data.preprocess.camera import CameraModel, Projection, decompose_projection
@@ -328,36 +328,8 @@ def test_decompose_projection_rejects_bad_matrices() -> None:
 
 # -- real data ---------------------------------------------------------------------------------------
 
-def read_ascii_pcd(path: Path) -> tuple[list[str], np.ndarray]:
-    """Fields and rows of an ASCII PCD (header lines up to DATA ascii)."""
-    lines = path.read_text().splitlines()
-    fields: list[str] = []
-    for i, line in enumerate(lines):
-        if line.startswith("FIELDS"):
-            fields = line.split()[1:]
-        if line.startswith("DATA"):
-            assert line.split()[1] == "ascii"
-            return fields, np.loadtxt(lines[i + 1 :], dtype=np.float64, ndmin=2)
-    raise AssertionError("no DATA line")
-
-
-def load_pair(folder: Path):
-    """The real pair: cloud (N, 4), image, an OPENCV CameraModel of the image's size, T_cam_lidar, and K, D."""
-    fields, cloud = read_ascii_pcd(folder / "0.pcd")
-    assert fields == ["x", "y", "z", "intensity"]
-    image = cv2.imread(str(folder / "0.png"), cv2.IMREAD_COLOR)
-    intr = json.loads((folder / "center_camera-intrinsic.json").read_text())["center_camera-intrinsic"]["param"]
-    extr = json.loads((folder / "top_center_lidar-to-center_camera-extrinsic.json").read_text())
-    T = np.array(extr["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"], float)
-    K = np.array(intr["cam_K"]["data"], float)
-    D = np.array(intr["cam_dist"]["data"], float).ravel()
-    h, w = image.shape[:2]
-    cam = CameraModel("OPENCV", w, h, [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D])
-    return cloud, image, cam, T, K, D, intr
-
-
 def test_real_lidar_camera_pair(real_data: Path) -> None:
-    cloud, image, cam, T, K, D, intr = load_pair(real_data / "lidar_camera_pair")
+    cloud, image, cam, T, K, D, intr = load_lidar_camera_pair(real_data / "lidar_camera_pair")
     print({k: (v if not isinstance(v, dict) else sorted(v)) for k, v in intr.items()})
     assert cloud.shape == (78238, 4)
     assert image.shape[:2] == (1200, 1920) and (intr["img_dist_w"], intr["img_dist_h"]) == (1920, 1080)

@@ -10,7 +10,6 @@ the window centre from the rounded position.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from readback import load_lidar_camera_pair
 
 from fusion_data.preprocess.accumulate import accumulate, select_scans
 from fusion_data.preprocess.camera import CameraModel
@@ -376,21 +376,8 @@ def test_params_validation() -> None:
 
 # -- real clouds -----------------------------------------------------------------------------------------
 
-def read_ascii_pcd(path: Path) -> np.ndarray:
-    lines = path.read_text().splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith("DATA ascii")) + 1
-    return np.loadtxt(lines[start:], dtype=np.float64, ndmin=2)
-
-
 def real_pair(folder: Path):
-    cloud = read_ascii_pcd(folder / "0.pcd")
-    image = cv2.imread(str(folder / "0.png"), cv2.IMREAD_COLOR)
-    intr = json.loads((folder / "center_camera-intrinsic.json").read_text())["center_camera-intrinsic"]["param"]
-    extr = json.loads((folder / "top_center_lidar-to-center_camera-extrinsic.json").read_text())
-    T = np.array(extr["top_center_lidar-to-center_camera-extrinsic"]["param"]["sensor_calib"]["data"], float)
-    K = np.array(intr["cam_K"]["data"], float)
-    D = np.array(intr["cam_dist"]["data"], float).ravel()
-    cam = CameraModel("OPENCV", image.shape[1], image.shape[0], [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *D])
+    cloud, image, cam, T, *_ = load_lidar_camera_pair(folder)
     return cloud[:, :3], image, cam, T
 
 
