@@ -127,6 +127,98 @@ def synth(
     _say(f"  ground truth: {summary.truth} ({summary.frames_with_target} of {summary.frames} frames show the target)")
 
 
+@app.command("build-dataset")
+def build_dataset(
+    recordings: list[Path] | None = typer.Argument(None, help="Recordings (.bag, .mcap, ROS2 bag folders); each "
+                                                     "one recording. Multi-file recordings: use --manifest."),
+    out: Path = typer.Option(..., "--out", "-o", help="Dataset folder to write."),
+    rig: str = typer.Option("bit-mid40-zed2", "--rig", help="Rig preset name or YAML."),
+    config: Path | None = typer.Option(None, "--config", help="Build YAML; options given here override it."),
+    manifest: Path | None = typer.Option(None, "--manifest", help="YAML or CSV: path, subset, split, notes."),
+    subset: Literal["GL", "LL", "CD", "GL-D"] | None = typer.Option(None, "--subset",
+                                                                       help="Subset of the recordings given here."),
+    split: Literal["train", "val", "test"] | None = typer.Option(None, "--split",
+                                                                    help="Split of the recordings given here."),
+    k: int | None = typer.Option(None, "--k", help="Scans accumulated per frame.", show_default="40"),
+    method: Literal["original", "reordered", "discretized"] | None = typer.Option(
+        None, "--method", help="Up-sampling method.", show_default="discretized"),
+    gamma: float | None = typer.Option(None, "--gamma", help="Discretisation (pixels).", show_default="0.1"),
+    kernel: int | None = typer.Option(None, "--kernel", help="Up-sampling window l.", show_default="5"),
+    labels: Path | None = typer.Option(None, "--labels", help="YOLO files named by sample id, or a COCO JSON."),
+    auto_label: str | None = typer.Option(None, "--auto-label", help="Label from this target-pose topic."),
+    truth: bool = typer.Option(False, "--truth", help="Labels from the synthetic sidecars (the default when all "
+                               "recordings have one)."),
+    no_labels: bool = typer.Option(False, "--no-labels", help="Write empty label files (label later)."),
+    split_by_frame: bool = typer.Option(False, "--split-by-frame", help="Split frames, not recordings (leaks!)."),
+    workers: int = typer.Option(1, "--workers", "-j", min=1, help="Recordings (or chunks) built in parallel."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted build in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the dataset in --out."),
+    show_config: bool = typer.Option(False, "--show-config", help="Print the resolved build config and exit."),
+) -> None:
+    """Build the RGBXYZ dataset: accumulate, project and up-sample the LiDAR for every camera frame, label, split."""
+    from fusion_data.config import dump_yaml, load_model, validate
+    from fusion_data.dataset.build import SKIP_REASONS, build_dataset as build
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.dataset.manifest import Entry, read_manifest
+    from fusion_data.errors import InputError
+    from fusion_data.rig import load_rig
+
+    data = (load_model(BuildConfig, config) if config else BuildConfig()).model_dump()
+    data.update({key: v for key, v in {"k": k, "method": method, "gamma": gamma, "kernel": kernel}.items()
+                 if v is not None})
+    chosen = [n for n, on in (("--labels", labels is not None), ("--auto-label", auto_label is not None),
+                              ("--truth", truth), ("--no-labels", no_labels)) if on]
+    if len(chosen) > 1:
+        raise InputError(f"choose one label source, not {' and '.join(chosen)}")
+    if labels is not None:
+        data["labels"].update(source="dir", path=str(labels))
+    elif auto_label is not None:
+        data["labels"].update(source="topic", topic=auto_label)
+    elif truth:
+        data["labels"]["source"] = "truth"
+    elif no_labels:
+        data["labels"]["source"] = "none"
+    if split_by_frame:
+        data["splits"]["by"] = "frame"
+    cfg = validate(BuildConfig, data, "command-line options")
+    if show_config:
+        typer.echo(dump_yaml(cfg), nl=False)
+        return
+    entries = read_manifest(manifest) if manifest else []
+    for path in recordings or []:
+        if not path.exists():
+            raise InputError(f"{path}: no such recording")
+        entries.append(Entry([path], subset, split))
+    if not entries:
+        raise InputError("no recordings: give recording paths or --manifest")
+    summary = build(entries, load_rig(rig), cfg, out, resume=resume, overwrite=overwrite, workers=workers,
+                    progress=_settings.progress, say=_say)
+    _say(f"wrote {summary.out}: {summary.samples} samples from {summary.frames} frames in {summary.seconds:.1f} s "
+         f"({summary.rate:.1f} samples/s)")
+    for reason, n in sorted(summary.skipped.items()):
+        _say(f"  skipped {n}: {SKIP_REASONS.get(reason, reason)}")
+    _say(f"  report: {summary.out / 'build_report.json'}")
+    if summary.damage:
+        for line in summary.damage:
+            typer.echo(f"fusion: error: {line}", err=True)
+        raise typer.Exit(2)
+
+
+@app.command()
+def inspect(
+    dataset: Path = typer.Argument(..., help="Dataset folder."),
+    preview: Path | None = typer.Option(None, "--preview", help="Write a mosaic of samples (RGB, XYZ, boxes)."),
+) -> None:
+    """Counts per subset and split, boxes, LiDAR coverage; optionally a preview mosaic."""
+    from fusion_data.dataset.inspect import inspect_dataset, preview as make_preview
+    from fusion_data.dataset.reader import Dataset
+
+    ds = Dataset(dataset)
+    typer.echo(inspect_dataset(ds).text())
+    if preview is not None:
+        _say(f"preview: {make_preview(ds, preview)}")
+
+
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",
                     no_args_is_help=True)
 app.add_typer(bench, name="bench")

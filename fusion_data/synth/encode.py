@@ -16,13 +16,11 @@ import struct
 
 import numpy as np
 
+from fusion_data.ingest.decode import CUSTOM_POINT
 from fusion_data.ingest.typestore import LIVOX_ROS1, LIVOX_ROS2, Profile, typestore
 
-#: One Livox CustomPoint as ROS1 packs it (19 bytes).
-CUSTOM_POINT_ROS1 = np.dtype(
-    [("offset_time", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-     ("reflectivity", "u1"), ("tag", "u1"), ("line", "u1")]
-)
+#: One Livox CustomPoint as ROS1 packs it (19 bytes), the layout the decoder reads.
+CUSTOM_POINT_ROS1 = CUSTOM_POINT
 #: One Livox CustomPoint in CDR: the same fields, 20 bytes apart.
 CUSTOM_POINT_CDR = np.dtype(
     {"names": list(CUSTOM_POINT_ROS1.names),

@@ -1,0 +1,90 @@
+"""Configuration of a dataset build (``fusion build-dataset --config BUILD.yaml`` and its options)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from fusion_data.config import StrictModel
+
+
+class TargetModel(StrictModel):
+    """The target UAV's shape for automatic labels from its pose (metres, in its body frame, z up).
+
+    ``quadrotor``: four rotor disks of ``rotor_radius`` at ``motor_radius``
+    from the centre (X configuration) at height ``rotor_z``, over a body box
+    reaching from ``bottom_z`` to ``top_z`` and ``body_half`` sideways.
+    ``box``: a box of ``size`` around ``center``. The defaults are the
+    synthetic world's target.
+    """
+
+    kind: Literal["quadrotor", "box"] = "quadrotor"
+    motor_radius: float = Field(0.165, gt=0)
+    rotor_radius: float = Field(0.065, gt=0)
+    rotor_z: float = 0.037
+    body_half: list[float] = Field(default_factory=lambda: [0.09, 0.076])
+    bottom_z: float = -0.121
+    top_z: float = 0.066
+    size: list[float] = Field(default_factory=lambda: [0.46, 0.46, 0.19])
+    center: list[float] = Field(default_factory=lambda: [0.0, 0.0, -0.03])
+
+
+class LabelConfig(StrictModel):
+    """Where labels come from.
+
+    ``truth``: the synthetic world's sidecar (``NAME.truth.json``);
+    ``dir``: YOLO files named by sample id, or a COCO JSON (``path``);
+    ``topic``: automatic labels from a target-pose topic (``topic``, ``target``);
+    ``none``: every label file empty (to label later and import with ``dir``);
+    ``auto``: ``truth`` when every recording has a sidecar, else an error.
+    """
+
+    source: Literal["auto", "truth", "dir", "topic", "none"] = "auto"
+    path: str | None = None
+    topic: str | None = None
+    target: TargetModel = Field(default_factory=TargetModel)
+    target_frame: str = Field("target", description="child frame of the target's TF transforms (TF topics only)")
+    min_box_px: float = Field(2.0, ge=0, description="boxes narrower or lower than this (pixels) are dropped")
+
+    @model_validator(mode="after")
+    def _needs(self) -> LabelConfig:
+        if self.source == "dir" and not self.path:
+            raise ValueError("labels.source 'dir' needs labels.path (a folder of YOLO files or a COCO JSON)")
+        if self.source == "topic" and not self.topic:
+            raise ValueError("labels.source 'topic' needs labels.topic (the target's pose topic)")
+        return self
+
+
+class SplitConfig(StrictModel):
+    """How recordings without a split in the manifest are split."""
+
+    by: Literal["recording", "frame"] = "recording"
+    ratios: list[float] = Field(default_factory=lambda: [0.7, 0.15, 0.15])
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _ratios(self) -> SplitConfig:
+        if len(self.ratios) != 3 or min(self.ratios) < 0 or sum(self.ratios) <= 0:
+            raise ValueError(f"splits.ratios must be three non-negative numbers (train, val, test), got {self.ratios}")
+        return self
+
+
+class BuildConfig(StrictModel):
+    """Everything a build does, recorded in dataset.yaml."""
+
+    k: int = Field(40, ge=1, description="LiDAR scans accumulated per frame")
+    method: Literal["original", "reordered", "discretized"] = "discretized"
+    gamma: float = Field(0.1, gt=0)
+    kernel: int = Field(5, ge=1)
+    kd_cap: float = Field(0.05, gt=0)
+    kr_mode: Literal["paper", "range"] = "paper"
+    sign: Literal["signed", "abs"] = "signed"
+    deskew: bool = False
+    pose_mode: Literal["closest", "interpolate"] = "closest"
+    pose_tolerance_ms: float = Field(100.0, gt=0, description="largest gap between a time and its nearest pose")
+    sync_window_ms: float = Field(500.0, gt=0, description="how long a frame waits for late scans and poses")
+    frame_stride: int = Field(1, ge=1, description="keep every n-th camera frame")
+    classes: list[str] = Field(default_factory=lambda: ["target"])
+    labels: LabelConfig = Field(default_factory=LabelConfig)
+    splits: SplitConfig = Field(default_factory=SplitConfig)

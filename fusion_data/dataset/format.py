@@ -1,0 +1,91 @@
+"""The RGBXYZ dataset on disk, format version 1 (DESIGN.md section 6), readable without this code.
+
+::
+
+    dataset.yaml     format version, classes, channel order, xyz encoding, image size,
+                     resolved build and rig configs, counts per subset and split,
+                     source recordings with their sha256
+    samples.csv      one row per sample (id, split, subset, source, stamp_ns, ...)
+    rgb/<id>.png     8-bit colour image as recorded
+    xyz/<id>.png     16-bit 3-channel PNG of the up-sampled LiDAR XYZ (metres, LiDAR frame)
+    labels/<id>.txt  YOLO lines "class cx cy w h", normalised; an empty file is a negative
+
+XYZ encoding: per coordinate v = round(c / 0.01) + 32768, clipped to 1..65535;
+v = 0 in all three channels means no LiDAR data at that pixel. The PNG's
+red, green and blue channels hold X, Y and Z (so OpenCV, which reads in BGR
+order, returns Z, Y, X). Paths in samples.csv are relative to the dataset
+folder and may not leave it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+FORMAT_VERSION = 1
+CHANNELS = ("R", "G", "B", "X", "Y", "Z")
+XYZ_SCALE_M = 0.01
+XYZ_OFFSET = 32768
+SUBSETS = ("GL", "LL", "CD", "GL-D")
+SPLITS = ("train", "val", "test")
+SAMPLE_COLUMNS = ("id", "split", "subset", "source", "stamp_ns", "n_points", "xyz_pixels", "n_boxes",
+                  "rgb", "xyz", "label")
+XYZ_ENCODING = {
+    "png_channels": ["X", "Y", "Z"],
+    "scale_m": XYZ_SCALE_M,
+    "offset": XYZ_OFFSET,
+    "invalid": 0,
+    "frame": "LiDAR frame of the newest accumulated scan (x forward, y left, z up)",
+}
+#: PNG settings for the sample images: zlib level 1, the "sub" filter and run-length matching
+#: encode 672x376 images in about a third of the default's time, and smaller (measured: RGB
+#: 10 ms / 380 kB, XYZ 6 ms / 60 kB, against 28 ms / 420 kB and 13 ms / 66 kB).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+
+
+def sample_id(recording: str, stamp_ns: int) -> str:
+    """A stable sample id: the recording's name and the frame's stamp (never changes on a rebuild)."""
+    return f"{safe_name(recording)}_{int(stamp_ns)}"
+
+
+def safe_name(name: str) -> str:
+    """A file-name-safe version of a recording name."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "recording"
+
+
+def encode_xyz(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """XYZ (H, W, 3) metres + valid (H, W) -> uint16 (H, W, 3) in OpenCV's channel order (Z, Y, X)."""
+    out = np.zeros(xyz.shape, np.uint16)
+    v = np.rint(xyz[valid].astype(np.float64) / XYZ_SCALE_M) + XYZ_OFFSET  # only the pixels with data
+    out[valid] = np.clip(v, 1, 65535).astype(np.uint16)[:, ::-1]
+    return out
+
+
+def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uint16 (H, W, 3) as OpenCV reads it -> (XYZ float32 metres, valid mask)."""
+    v = png[..., ::-1].astype(np.int32)
+    valid = np.any(v != 0, axis=2)
+    xyz = ((v - XYZ_OFFSET) * XYZ_SCALE_M).astype(np.float32)
+    xyz[~valid] = 0.0
+    return xyz, valid
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write a file under a temporary name, then rename: a reader never sees half a file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """An image (uint8 BGR or uint16) as PNG, atomically."""
+    ok, buf = cv2.imencode(".png", image, PNG_PARAMS)
+    if not ok:
+        raise OSError(f"{path}: OpenCV could not encode the PNG")
+    write_atomic(path, buf.tobytes())

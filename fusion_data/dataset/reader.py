@@ -1,0 +1,109 @@
+"""Reading an RGBXYZ dataset (format version 1) back: metadata, sample rows, images, XYZ and boxes."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from fusion_data.dataset.format import FORMAT_VERSION, SAMPLE_COLUMNS, decode_xyz
+from fusion_data.dataset.labels import Box, parse_yolo
+from fusion_data.errors import InputError
+
+
+@dataclass(frozen=True)
+class SampleRow:
+    """One row of samples.csv."""
+
+    id: str
+    split: str
+    subset: str
+    source: str
+    stamp_ns: int
+    n_points: int
+    xyz_pixels: int
+    n_boxes: int
+    rgb: str
+    xyz: str
+    label: str
+
+
+@dataclass
+class Sample:
+    """A loaded sample: BGR image, XYZ (metres) and its valid mask, boxes in pixels."""
+
+    row: SampleRow
+    bgr: np.ndarray
+    xyz: np.ndarray
+    valid: np.ndarray
+    boxes: list[Box]
+
+
+class Dataset:
+    """An RGBXYZ dataset folder.
+
+    Raises:
+        InputError: the folder is not a dataset, of another format version, or
+            its samples.csv names files outside the folder.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        meta = self.root / "dataset.yaml"
+        if not meta.is_file():
+            raise InputError(f"{self.root}: not a dataset (no dataset.yaml)")
+        self.meta = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        if self.meta.get("format_version") != FORMAT_VERSION:
+            raise InputError(f"{meta}: format version {self.meta.get('format_version')}, this reader reads "
+                             f"{FORMAT_VERSION}")
+        self.classes: list[str] = list(self.meta["classes"])
+        self.width, self.height = self.meta["image_size"]
+        self.rows = self._read_rows()
+
+    def _read_rows(self) -> list[SampleRow]:
+        path = self.root / "samples.csv"
+        if not path.is_file():
+            raise InputError(f"{self.root}: no samples.csv")
+        rows = []
+        root = self.root.resolve()
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if tuple(reader.fieldnames or ()) != SAMPLE_COLUMNS:
+                raise InputError(f"{path}: columns {reader.fieldnames}, expected {list(SAMPLE_COLUMNS)}")
+            for i, r in enumerate(reader, 2):
+                for key in ("rgb", "xyz", "label"):
+                    p = (self.root / r[key]).resolve()
+                    if Path(r[key]).is_absolute() or root not in p.parents:
+                        raise InputError(f"{path}:{i}: {key} path {r[key]!r} leaves the dataset folder")
+                rows.append(SampleRow(r["id"], r["split"], r["subset"], r["source"], int(r["stamp_ns"]),
+                                      int(r["n_points"]), int(r["xyz_pixels"]), int(r["n_boxes"]), r["rgb"], r["xyz"],
+                                      r["label"]))
+        return rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def select(self, split: str | None = None, subsets: list[str] | None = None) -> list[SampleRow]:
+        """Rows of a split and/or subsets."""
+        return [r for r in self.rows if (split is None or r.split == split) and (subsets is None or r.subset in subsets)]
+
+    def boxes(self, row: SampleRow) -> list[Box]:
+        """The row's labelled boxes (pixels)."""
+        text = (self.root / row.label).read_text(encoding="utf-8")
+        boxes, problems = parse_yolo(text, self.width, self.height, len(self.classes), str(self.root / row.label))
+        if problems:
+            raise InputError("; ".join(problems))
+        return boxes
+
+    def load(self, row: SampleRow) -> Sample:
+        """Images and boxes of one sample."""
+        bgr = cv2.imread(str(self.root / row.rgb), cv2.IMREAD_COLOR)
+        png = cv2.imread(str(self.root / row.xyz), cv2.IMREAD_UNCHANGED)
+        if bgr is None or png is None or png.dtype != np.uint16:
+            raise InputError(f"{self.root}: sample {row.id}: image files missing or not readable")
+        xyz, valid = decode_xyz(png)
+        return Sample(row, bgr, xyz, valid, self.boxes(row))
