@@ -528,8 +528,11 @@ def _fingerprint(cfg: BuildConfig, rig: Rig, entries: list[Entry]) -> str:
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
 
-def _prepare_out(out: Path, fingerprint: str, resume: bool, overwrite: bool) -> None:
-    """Make ``out`` ready: new, resumed (same build), or replaced (``overwrite``); refuse anything else."""
+def _prepare_out(out: Path, fingerprint: str, resume: bool, overwrite: bool) -> bool:
+    """Make ``out`` ready: new, resumed (same build), or replaced (``overwrite``); refuse anything else.
+
+    Returns False when ``resume`` finds the same build already finished.
+    """
     state = out / BUILD_DIR / "state.json"
     if out.exists() and any(out.iterdir()):
         ours = (out / "dataset.yaml").is_file() or state.is_file()
@@ -546,13 +549,18 @@ def _prepare_out(out: Path, fingerprint: str, resume: bool, overwrite: bool) -> 
                 raise StateError(f"{out}: holds a build of other recordings or settings; use --overwrite to replace "
                                  "it, or another --out")
         elif resume and (out / "dataset.yaml").is_file():
-            raise StateError(f"{out}: the build there is already complete; nothing to resume (--overwrite rebuilds)")
+            done = yaml.safe_load((out / "dataset.yaml").read_text(encoding="utf-8")).get("fingerprint")
+            if done != fingerprint:
+                raise StateError(f"{out}: holds a finished build of other recordings or settings; use --overwrite "
+                                 "to replace it, or another --out")
+            return False  # complete already: nothing to do
         else:
             raise StateError(f"{out}: already exists and is not empty; use --resume to continue a build, "
                              "--overwrite to replace it, or another --out")
     for name in ("rgb", "xyz", "labels", f"{BUILD_DIR}/parts"):
         (out / name).mkdir(parents=True, exist_ok=True)
     write_atomic(state, json.dumps({"fingerprint": fingerprint}).encode())
+    return True
 
 
 def _jobs(entries: list[Entry], workers: int, rig: Rig) -> list[Job]:
@@ -621,7 +629,13 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
         for e in entries:
             e.split = None
     out = Path(out)
-    _prepare_out(out, _fingerprint(cfg, rig, entries), resume, overwrite)
+    fingerprint = _fingerprint(cfg, rig, entries)
+    if not _prepare_out(out, fingerprint, resume, overwrite):
+        report = json.loads((out / "build_report.json").read_text())
+        doc = yaml.safe_load((out / "dataset.yaml").read_text(encoding="utf-8"))
+        say(f"  {out}: already complete")
+        return BuildSummary(out, report["samples"], report["frames"], report["skipped"], report["seconds"],
+                            [JobResult(**j) for j in report["jobs"]], doc["counts"], report["damage"])
     jobs = _jobs(entries, workers, rig)
     parts = out / BUILD_DIR / "parts"
     results: dict[str, JobResult] = {}
@@ -640,7 +654,9 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
         from concurrent.futures import ProcessPoolExecutor
         import multiprocessing
 
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        # fork where there is one: the workers start at once with the compiled kernels loaded
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
             for res in pool.map(_run_job_star, [(job, rig, cfg, out, False) for job in todo]):
                 results[res.key] = res
                 say(_job_line(res))
@@ -649,8 +665,7 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
     if problems:
         raise InputError(f"{len(problems)} label problem(s): " + "; ".join(problems[:20])
                          + ("; ..." if len(problems) > 20 else ""))
-    summary = _finish(out, entries, jobs, ordered, rig, cfg, time.perf_counter() - t0)
-    return summary
+    return _finish(out, entries, jobs, ordered, rig, cfg, fingerprint, time.perf_counter() - t0)
 
 
 def _job_line(r: JobResult) -> str:
@@ -660,7 +675,7 @@ def _job_line(r: JobResult) -> str:
 
 
 def _finish(out: Path, entries: list[Entry], jobs: list[Job], results: list[JobResult], rig: Rig,
-            cfg: BuildConfig, seconds: float) -> BuildSummary:
+            cfg: BuildConfig, fingerprint: str, seconds: float) -> BuildSummary:
     """Merge the part lists into samples.csv, write dataset.yaml and build_report.json."""
     rows = []
     parts = out / BUILD_DIR / "parts"
@@ -696,6 +711,7 @@ def _finish(out: Path, entries: list[Entry], jobs: list[Job], results: list[JobR
         "recordings": recordings,
         "build": cfg.model_dump(mode="json"),
         "rig": rig.model_dump(mode="json"),
+        "fingerprint": fingerprint,  # of the config, rig and recordings: lets --resume recognise the build
     }
     write_atomic(out / "dataset.yaml", yaml.safe_dump(doc, sort_keys=False).encode())
     skipped: Counter[str] = Counter()
