@@ -265,6 +265,77 @@ def bench_preprocess(
     typer.echo(f"peak memory of one pc_pre (discretized 0.1): {peak:.1f} MB")
 
 
+@bench.command("ingest")
+def bench_ingest(
+    recording: Path | None = typer.Argument(None, help="A ROS1 .bag with Livox CustomMsg scans; default: a "
+                                            "synthetic one of --duration seconds."),
+    topic: str = typer.Option("/livox/lidar", "--topic", help="LiDAR topic."),
+    duration: float = typer.Option(10.0, "--duration", min=1.0, help="Length of the synthetic recording (s)."),
+    repeats: int = typer.Option(5, "--repeats", min=1, help="Timed reads per fast reader (medians are reported)."),
+) -> None:
+    """Reading speed: our reader and decoders against rosbags' raw read + numpy view of the same file."""
+    _single_thread()
+    import tempfile
+
+    from fusion_data.ingest.benchmark import format_read_table, run_read_bench
+
+    with tempfile.TemporaryDirectory() as tmp:
+        if recording is None:
+            from fusion_data.synth.config import SynthConfig
+            from fusion_data.synth.recorder import synthesize
+
+            _say(f"writing a {duration:g} s synthetic recording ...")
+            recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
+        rows = run_read_bench(recording, topic, repeats=repeats)
+    typer.echo(f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
+               "page cache warm")
+    typer.echo(format_read_table(rows))
+
+
+@bench.command("build")
+def bench_build(
+    recordings: list[Path] | None = typer.Argument(None, help="Recordings to build; default: --count synthetic "
+                                                   "bags of --duration seconds."),
+    count: int = typer.Option(2, "--count", min=1, help="Synthetic recordings."),
+    duration: float = typer.Option(10.0, "--duration", min=1.0, help="Length of each synthetic recording (s)."),
+    workers: str = typer.Option("1,2", "--workers", help="Worker counts to time, comma separated."),
+    rig: str = typer.Option("bit-mid40-zed2", "--rig", help="Rig preset name or YAML."),
+    k: int = typer.Option(40, "--k", min=1, help="Scans accumulated per frame."),
+    repeats: int = typer.Option(1, "--repeats", min=1, help="Builds per configuration (medians are reported)."),
+    labels: bool = typer.Option(True, "--labels/--no-labels", help="Also measure the automatic labels' IoU "
+                                "against the synthetic ground truth."),
+) -> None:
+    """Build speed (samples/s by worker count) and automatic-label IoU, on synthetic recordings by default."""
+    _single_thread()
+    import tempfile
+
+    from fusion_data.dataset.benchmark import format_build_table, label_agreement, run_build_bench, synth_recordings
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.errors import InputError
+    from fusion_data.rig import load_rig
+
+    try:
+        counts = [int(w) for w in workers.split(",")]
+    except ValueError:
+        raise InputError(f"--workers {workers!r}: give worker counts such as 1,2") from None
+    cfg = BuildConfig(k=k)
+    the_rig = load_rig(rig)
+    with tempfile.TemporaryDirectory() as tmp:
+        if not recordings:
+            _say(f"writing {count} synthetic recordings of {duration:g} s ...")
+            recordings = synth_recordings(Path(tmp), count, duration)
+        rows = run_build_bench(recordings, the_rig, cfg, counts, repeats=repeats, folder=Path(tmp))
+        typer.echo(f"build-dataset of {len(recordings)} recording(s), k = {k}, {cfg.method} gamma {cfg.gamma}, "
+                   f"l = {cfg.kernel}, 672x376; median of {repeats}")
+        typer.echo(format_build_table(rows))
+        if labels:
+            if the_rig.topics.target_pose is None:
+                raise InputError(f"rig {rig}: no target_pose topic to label from; use --no-labels")
+            agree = label_agreement(recordings[0], the_rig, cfg, the_rig.topics.target_pose, folder=Path(tmp))
+            typer.echo(f"automatic labels of {recordings[0].name}: mean IoU {agree.mean_iou:.3f} with the ground "
+                       f"truth over {agree.boxes} boxes of 10 px or more ({agree.missed} missed)")
+
+
 def main() -> None:
     """Console entry point: runs the app, turning library errors into one line and exit status 2."""
     from fusion_data.errors import FusionError

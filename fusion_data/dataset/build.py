@@ -603,6 +603,12 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise InputError(f"two recordings are called {sorted(dup)[0]!r}; give them distinct names in the manifest")
+    seen: dict[str, str] = {}
+    for name in names:  # names become sample ids: two names of one safe form would share files
+        first = seen.setdefault(safe_name(name), name)
+        if first != name:
+            raise InputError(f"recordings {first!r} and {name!r} both give sample ids {safe_name(name)}_*; "
+                             "give them distinct names in the manifest")
     untagged = [e for e in entries if e.subset is None]
     if untagged:
         lines = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -65,7 +66,8 @@ class SplitConfig(StrictModel):
 
     @model_validator(mode="after")
     def _ratios(self) -> SplitConfig:
-        if len(self.ratios) != 3 or min(self.ratios) < 0 or sum(self.ratios) <= 0:
+        if (len(self.ratios) != 3 or not all(math.isfinite(r) and r >= 0 for r in self.ratios)
+                or sum(self.ratios) <= 0):
             raise ValueError(f"splits.ratios must be three non-negative numbers (train, val, test), got {self.ratios}")
         return self
 

@@ -19,6 +19,7 @@ folder and may not leave it.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from pathlib import Path
@@ -53,9 +54,17 @@ def sample_id(recording: str, stamp_ns: int) -> str:
     return f"{safe_name(recording)}_{int(stamp_ns)}"
 
 
+#: Longest safe name kept whole; longer ones are cut and keep a hash of the whole name, so that
+#: a sample file name stays under the usual 255-byte limit and ids stay distinct and stable.
+MAX_NAME = 200
+
+
 def safe_name(name: str) -> str:
-    """A file-name-safe version of a recording name."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "recording"
+    """A file-name-safe version of a recording name (at most MAX_NAME + 9 characters)."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "recording"
+    if len(safe) > MAX_NAME:
+        safe = f"{safe[:MAX_NAME]}-{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+    return safe
 
 
 def encode_xyz(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -78,9 +87,13 @@ def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_atomic(path: Path, data: bytes) -> None:
     """Write a file under a temporary name, then rename: a reader never sees half a file."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_png(path: Path, image: np.ndarray) -> None:

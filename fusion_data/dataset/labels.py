@@ -66,7 +66,10 @@ def parse_yolo(text: str, width: int, height: int, n_classes: int, source: str) 
         if not 0 <= cls < n_classes:
             problems.append(f"{source}:{i}: class id {cls} outside 0..{n_classes - 1}")
             continue
-        if not (np.isfinite([cx, cy, w, h]).all() and w > 0 and h > 0):
+        if not np.isfinite([cx, cy, w, h]).all():
+            problems.append(f"{source}:{i}: values must be finite, got {line.strip()!r}")
+            continue
+        if not (w > 0 and h > 0):
             problems.append(f"{source}:{i}: width and height must be positive numbers")
             continue
         eps = 1e-4
@@ -115,12 +118,13 @@ def read_coco(path: Path, ids: list[str], width: int, height: int, classes: list
     except json.JSONDecodeError as err:
         raise InputError(f"{path}: not valid JSON: {err}") from None
     problems = []
-    cat = {}
+    cat: dict[object, int] = {}
+    foreign: dict[object, str] = {}  # categories of other names: a problem only where an annotation uses one
     for c in doc.get("categories", []):
         if c.get("name") in classes:
-            cat[c["id"]] = classes.index(c["name"])
+            cat[c.get("id")] = classes.index(c["name"])
         else:
-            problems.append(f"{path}: category {c.get('name')!r} is not one of the dataset classes {classes}")
+            foreign[c.get("id")] = str(c.get("name"))
     images = {im["id"]: Path(im["file_name"]).stem for im in doc.get("images", [])}
     wanted = set(ids)
     out: dict[str, list[Box]] = {sid: [] for sid in images.values() if sid in wanted}
@@ -131,7 +135,11 @@ def read_coco(path: Path, ids: list[str], width: int, height: int, classes: list
         sid = images.get(ann.get("image_id"))
         if sid not in out:
             continue
-        if ann.get("category_id") not in cat:
+        cid = ann.get("category_id")
+        if cid not in cat:
+            what = (f"category {foreign[cid]!r} is not one of the dataset classes {classes}" if cid in foreign
+                    else f"category_id {cid} is not in the file's categories")
+            problems.append(f"{path}: annotation {ann.get('id')} of {sid}: {what}")
             continue
         x, y, w, h = (float(v) for v in ann["bbox"])
         if w <= 0 or h <= 0 or x < -1e-3 or y < -1e-3 or x + w > width + 1e-3 or y + h > height + 1e-3:

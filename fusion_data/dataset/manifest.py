@@ -33,8 +33,13 @@ class Entry:
     name: str = field(default="")
 
 
-def _entry(raw: dict, base: Path, source: str, index: int) -> Entry:
+def _entry(raw: object, base: Path, source: str, index: int) -> Entry:
     where = f"{source}: entry {index + 1}"
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: expected a mapping such as 'path: a.bag, subset: GL', got {raw!r}")
+    if None in raw:  # csv.DictReader puts the fields past the header under None
+        raise ConfigError(f"{where}: more fields than the header ({', '.join(k for k in raw if k)}); quote values "
+                          "that hold commas")
     unknown = set(raw) - {"path", "paths", "subset", "split", "notes", "name"}
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (path, subset, split, notes, name)")
@@ -42,6 +47,8 @@ def _entry(raw: dict, base: Path, source: str, index: int) -> Entry:
     if value is None:
         raise ConfigError(f"{where}: no 'path'")
     items = value if isinstance(value, list) else [p for p in str(value).split(";") if p.strip()]
+    if not items:
+        raise ConfigError(f"{where}: empty 'path'")
     paths = [(base / str(p).strip()) if not Path(str(p).strip()).is_absolute() else Path(str(p).strip())
              for p in items]
     for p in paths:
@@ -77,7 +84,7 @@ def read_manifest(path: Path) -> list[Entry]:
         rows = doc.get("recordings") if isinstance(doc, dict) else doc
         if not isinstance(rows, list):
             raise ConfigError(f"{path}: expected a list of recordings (or 'recordings:' holding one)")
-    return [_entry(dict(r), base, str(path), i) for i, r in enumerate(rows)]
+    return [_entry(r, base, str(path), i) for i, r in enumerate(rows)]
 
 
 def assign_splits(entries: list[Entry], ratios: tuple[float, float, float], seed: int) -> None:

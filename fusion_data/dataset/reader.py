@@ -56,12 +56,20 @@ class Dataset:
         meta = self.root / "dataset.yaml"
         if not meta.is_file():
             raise InputError(f"{self.root}: not a dataset (no dataset.yaml)")
-        self.meta = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        try:
+            self.meta = yaml.safe_load(meta.read_text(encoding="utf-8"))
+        except yaml.YAMLError as err:
+            raise InputError(f"{meta}: invalid YAML: {str(err).splitlines()[0]}") from None
+        if not isinstance(self.meta, dict):
+            raise InputError(f"{meta}: expected a mapping of dataset metadata, got {type(self.meta).__name__}")
         if self.meta.get("format_version") != FORMAT_VERSION:
             raise InputError(f"{meta}: format version {self.meta.get('format_version')}, this reader reads "
                              f"{FORMAT_VERSION}")
-        self.classes: list[str] = list(self.meta["classes"])
-        self.width, self.height = self.meta["image_size"]
+        try:
+            self.classes: list[str] = [str(c) for c in self.meta["classes"]]
+            self.width, self.height = (int(v) for v in self.meta["image_size"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise InputError(f"{meta}: 'classes' and 'image_size' (width, height) are required ({err})") from None
         self.rows = self._read_rows()
 
     def _read_rows(self) -> list[SampleRow]:
@@ -75,13 +83,18 @@ class Dataset:
             if tuple(reader.fieldnames or ()) != SAMPLE_COLUMNS:
                 raise InputError(f"{path}: columns {reader.fieldnames}, expected {list(SAMPLE_COLUMNS)}")
             for i, r in enumerate(reader, 2):
+                if None in r.values() or None in r:
+                    raise InputError(f"{path}:{i}: {len(SAMPLE_COLUMNS)} fields expected")
                 for key in ("rgb", "xyz", "label"):
                     p = (self.root / r[key]).resolve()
                     if Path(r[key]).is_absolute() or root not in p.parents:
                         raise InputError(f"{path}:{i}: {key} path {r[key]!r} leaves the dataset folder")
-                rows.append(SampleRow(r["id"], r["split"], r["subset"], r["source"], int(r["stamp_ns"]),
-                                      int(r["n_points"]), int(r["xyz_pixels"]), int(r["n_boxes"]), r["rgb"], r["xyz"],
-                                      r["label"]))
+                try:
+                    rows.append(SampleRow(r["id"], r["split"], r["subset"], r["source"], int(r["stamp_ns"]),
+                                          int(r["n_points"]), int(r["xyz_pixels"]), int(r["n_boxes"]), r["rgb"],
+                                          r["xyz"], r["label"]))
+                except (TypeError, ValueError) as err:
+                    raise InputError(f"{path}:{i}: a short row or a value that is not an integer ({err})") from None
         return rows
 
     def __len__(self) -> int:
