@@ -32,3 +32,41 @@ def test_bench_preprocess_table(tmp_path):
                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "| discretized 0.1 |" in out.stdout and "647.42" in out.stdout
+
+
+def _table(stdout: str) -> list[list[str]]:
+    return [[c.strip() for c in line.strip("|").split("|")] for line in stdout.splitlines()
+            if line.startswith("| ") and not line.startswith("| reader") and not line.startswith("| configuration")]
+
+
+def test_bench_ingest_reads_the_same_scans_every_way(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "-q", "bench", "ingest", "--duration", "1",
+                          "--repeats", "2"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rows = _table(out.stdout)
+    assert [r[0] for r in rows] == ["rosbags raw + numpy view (baseline)", "fusion Recording + decode_cloud",
+                                    "rosbags deserialise_ros1"]
+    # 1 s of the Mid-40 at 100 Hz: 100 scans of 1000 points, the same in every way
+    assert {(r[1], r[2]) for r in rows} == {("100", "100000")}
+    assert rows[0][6] == "100 %" and all(float(r[4]) > 0 for r in rows)
+
+
+def test_bench_ingest_rejects_a_missing_topic(tmp_path, recording):
+    rec = recording(format="bag").path
+    out = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "bench", "ingest", str(rec), "--topic", "/nope"],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode == 2 and out.stderr.startswith("fusion: error:") and "/nope" in out.stderr
+
+
+def test_bench_build_times_every_configuration_on_the_same_samples(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "-q", "bench", "build", "--duration", "1.5",
+                          "--count", "2", "--workers", "1,2", "--k", "10"], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr
+    rows = _table(out.stdout)
+    assert [r[0] for r in rows] == ["1 worker, held to one core", "1 worker", "2 workers"]
+    samples = {int(r[2]) for r in rows}
+    assert len(samples) == 1 and samples.pop() >= 20
+    assert rows[1][4] == "1.00x"
+    line = next(x for x in out.stdout.splitlines() if x.startswith("automatic labels"))
+    assert float(line.split("mean IoU ")[1].split()[0]) >= 0.85

@@ -137,13 +137,27 @@ def test_labels_from_a_folder_and_their_problems(recording, tmp_path):
         (labels / f"{r.id}.txt").write_text((ref.out / r.label).read_text())
     again = _build([rec], tmp_path / "dir", cfg=BuildConfig(k=10, labels=LabelConfig(source="dir", path=str(labels))))
     assert filecmp.cmp(ref.out / "samples.csv", again.out / "samples.csv", shallow=False)
-    bad = ds.rows[0].id
+    cfg = BuildConfig(k=10, labels=LabelConfig(source="dir", path=str(labels)))
+    bad, gone = ds.rows[0].id, ds.rows[1].id
+    good = (labels / f"{bad}.txt").read_text()
+    # bad lines: every one listed before anything is written
     (labels / f"{bad}.txt").write_text("3 0.5 0.5 0.1 0.1\n0 0.99 0.5 0.2 0.1\n")
-    (labels / f"{ds.rows[1].id}.txt").unlink()
     with pytest.raises(InputError) as err:
-        _build([rec], tmp_path / "dir2", cfg=BuildConfig(k=10, labels=LabelConfig(source="dir", path=str(labels))))
-    text = str(err.value)
-    assert "class id 3" in text and "leaves the image" in text and f"{ds.rows[1].id}.txt: missing" in text
+        _build([rec], tmp_path / "dir2", cfg=cfg)
+    assert "class id 3" in str(err.value) and "leaves the image" in str(err.value)
+    assert not (tmp_path / "dir2").exists()
+    # a missing file shows only as the build reaches its sample: the others are written, that one left for --resume
+    (labels / f"{bad}.txt").write_text(good)
+    missing = (labels / f"{gone}.txt").read_text()
+    (labels / f"{gone}.txt").unlink()
+    with pytest.raises(InputError, match=f"{gone}.txt: missing.*") as err:
+        _build([rec], tmp_path / "dir2", cfg=cfg)
+    assert "--resume" in str(err.value)
+    assert not (tmp_path / "dir2" / "labels" / f"{gone}.txt").exists()
+    assert (tmp_path / "dir2" / "labels" / f"{ds.rows[2].id}.txt").is_file()
+    (labels / f"{gone}.txt").write_text(missing)
+    fixed = _build([rec], tmp_path / "dir2", cfg=cfg, resume=True)
+    assert filecmp.cmp(ref.out / "samples.csv", fixed.out / "samples.csv", shallow=False)
 
 
 def test_workers_give_the_same_dataset(recording, tmp_path):
@@ -262,9 +276,8 @@ def _livox(data: bytes, xyz: np.ndarray | None = None, stamp: int | None = None)
 
 def test_bad_scans_and_stamps_are_survived_and_counted(recording, tmp_path):
     src = recording(format="bag", duration_s=2.0, seed=41).path
-    lidar, cam, pose = RIG.topics.lidar, RIG.topics.camera, RIG.topics.pose
+    lidar, cam = RIG.topics.lidar, RIG.topics.camera
     count = {"scan": 0, "frame": 0}
-    held: dict[str, bytes] = {}
 
     def edit(topic, log_ns, data):
         if topic == lidar:

@@ -51,7 +51,7 @@ from fusion_data.dataset.format import (
     write_atomic,
     write_png,
 )
-from fusion_data.dataset.labels import Box, parse_yolo, read_coco, to_yolo_lines
+from fusion_data.dataset.labels import Box, parse_yolo, read_coco, read_label_dir, to_yolo_lines
 from fusion_data.dataset.manifest import Entry, assign_splits
 from fusion_data.errors import FusionError, InputError, StateError
 from fusion_data.ingest.decode import (
@@ -178,7 +178,7 @@ class _Labeler:
 
     def boxes(self, sid: str, raw_stamp_ns: int, T_world_body: np.ndarray | None,
               T_world_target: np.ndarray | None) -> list[Box] | None:
-        """The frame's boxes; None when the source has nothing for it (the frame is skipped)."""
+        """The frame's boxes; None when the source has nothing for it or a problem (the sample is not written)."""
         if self.source == "none":
             return []
         if self.source == "truth":
@@ -192,25 +192,37 @@ class _Labeler:
         # labels made in a tool: YOLO files named by sample id, or a COCO file
         if getattr(self, "coco_path", None) is not None:
             if self.coco is None:
-                self.coco = _read_coco_all(self.coco_path, self.camera, self.cfg.classes)
+                self.coco = read_coco(self.coco_path, None, self.camera.width, self.camera.height, self.cfg.classes)
             if sid not in self.coco:
                 self.problems.append(f"{self.coco_path}: no image entry for sample {sid}")
-                return []
+                return None
             return self.coco[sid]
         f = Path(self.cfg.labels.path) / f"{sid}.txt"  # type: ignore[arg-type]
         if not f.is_file():
             self.problems.append(f"{f}: missing (every sample needs a label file; an empty file is a negative)")
-            return []
+            return None
         boxes, bad = parse_yolo(f.read_text(encoding="utf-8"), self.camera.width, self.camera.height,
                                 len(self.cfg.classes), str(f))
         self.problems += bad
-        return boxes
+        return None if bad else boxes
 
 
-def _read_coco_all(path: Path, camera: CameraModel, classes: list[str]) -> dict[str, list[Box]]:
-    doc = json.loads(path.read_text(encoding="utf-8"))
-    ids = [Path(im["file_name"]).stem for im in doc.get("images", [])]
-    return read_coco(path, ids, camera.width, camera.height, classes)
+def _check_labels(path: Path, rig: Rig, classes: list[str]) -> None:
+    """Every label file of a folder, or the whole COCO file, checked before the build writes anything.
+
+    Which samples need a label is known only as frames build; a missing one is
+    reported at the end (and that sample left for ``--resume``).
+
+    Raises:
+        InputError: the folder or file is missing, or any label in it is bad (all listed).
+    """
+    w, h = rig.camera.width, rig.camera.height
+    if path.suffix.lower() == ".json":
+        read_coco(path, None, w, h, classes)
+        return
+    if not path.is_dir():
+        raise InputError(f"{path}: no such label folder (YOLO files named by sample id, or a COCO .json)")
+    read_label_dir(path, sorted(f.stem for f in path.glob("*.txt")), w, h, len(classes))
 
 
 def _frame_split(sid: str, ratios: list[float], seed: int) -> str:
@@ -417,8 +429,10 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
                         _skip(result, skipped, "no_target_pose", str(err))
                         return
                 boxes = labeler.boxes(sid, raw_stamp, T_world_body, T_world_target)
-                if boxes is None:
-                    _skip(result, skipped, "no_truth", f"{job.name}: no sidecar entry for the frame at {raw_stamp}")
+                if boxes is None:  # other sources: a label problem, left unbuilt for --resume after the fix
+                    if labeler.source == "truth":
+                        _skip(result, skipped, "no_truth", f"{job.name}: no sidecar entry for the frame at "
+                              f"{raw_stamp}")
                     return
                 for k, v in frame.cloud.dropped.items():
                     result.dropped_points[k] = result.dropped_points.get(k, 0) + v
@@ -465,7 +479,8 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
         result.label_problems = labeler.problems
     result.skipped.update(skipped)
     result.seconds = time.perf_counter() - t_start
-    write_atomic(parts / f"{job.key}.done.json", json.dumps(asdict(result)).encode())
+    if not result.label_problems:  # a job with label problems stays unfinished for --resume
+        write_atomic(parts / f"{job.key}.done.json", json.dumps(asdict(result)).encode())
     return result
 
 
@@ -627,6 +642,8 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
             raise InputError(f"{missing[0]}: no labels: it has no synthetic sidecar; give --labels DIR, "
                              "--auto-label TOPIC or --no-labels")
         cfg = cfg.model_copy(update={"labels": cfg.labels.model_copy(update={"source": "truth"})})
+    if cfg.labels.source == "dir":
+        _check_labels(Path(cfg.labels.path), rig, cfg.classes)  # type: ignore[arg-type]
     if cfg.splits.by == "recording":
         assign_splits(entries, tuple(cfg.splits.ratios), cfg.splits.seed)  # type: ignore[arg-type]
     else:
@@ -669,8 +686,8 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
     ordered = [results[j.key] for j in jobs]
     problems = [p for r in ordered for p in r.label_problems]
     if problems:
-        raise InputError(f"{len(problems)} label problem(s): " + "; ".join(problems[:20])
-                         + ("; ..." if len(problems) > 20 else ""))
+        raise InputError(f"{len(problems)} label problem(s); the other samples are written, fix the labels and run "
+                         "again with --resume: " + "; ".join(problems[:20]) + ("; ..." if len(problems) > 20 else ""))
     return _finish(out, entries, jobs, ordered, rig, cfg, fingerprint, time.perf_counter() - t0)
 
 

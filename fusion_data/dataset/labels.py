@@ -105,8 +105,13 @@ def read_label_dir(folder: Path, ids: list[str], width: int, height: int, n_clas
     return out
 
 
-def read_coco(path: Path, ids: list[str], width: int, height: int, classes: list[str]) -> dict[str, list[Box]]:
+def read_coco(path: Path, ids: list[str] | None, width: int, height: int,
+              classes: list[str]) -> dict[str, list[Box]]:
     """COCO JSON of a labelling tool: images named ``<id>.png`` (any folder), categories by name.
+
+    Args:
+        ids: the sample ids that need labels (each must have an image entry);
+            None: every image of the file.
 
     Raises:
         InputError: listing every problem at once.
@@ -117,6 +122,18 @@ def read_coco(path: Path, ids: list[str], width: int, height: int, classes: list
         raise InputError(f"{path}: no such COCO file") from None
     except json.JSONDecodeError as err:
         raise InputError(f"{path}: not valid JSON: {err}") from None
+    if not isinstance(doc, dict) or not all(isinstance(doc.get(k, []), list)
+                                            for k in ("images", "categories", "annotations")):
+        raise InputError(f"{path}: not a COCO file (expected an object with lists 'images', 'categories', "
+                         "'annotations')")
+    try:
+        return _coco_boxes(path, doc, ids, width, height, classes)
+    except (KeyError, TypeError, ValueError, AttributeError) as err:
+        raise InputError(f"{path}: malformed COCO entry ({type(err).__name__}: {err})") from None
+
+
+def _coco_boxes(path: Path, doc: dict, ids: list[str] | None, width: int, height: int,
+                classes: list[str]) -> dict[str, list[Box]]:
     problems = []
     cat: dict[object, int] = {}
     foreign: dict[object, str] = {}  # categories of other names: a problem only where an annotation uses one
@@ -126,6 +143,8 @@ def read_coco(path: Path, ids: list[str], width: int, height: int, classes: list
         else:
             foreign[c.get("id")] = str(c.get("name"))
     images = {im["id"]: Path(im["file_name"]).stem for im in doc.get("images", [])}
+    if ids is None:
+        ids = list(images.values())
     wanted = set(ids)
     out: dict[str, list[Box]] = {sid: [] for sid in images.values() if sid in wanted}
     for sid in ids:

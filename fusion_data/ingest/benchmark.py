@@ -17,8 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion_data.errors import InputError
 from fusion_data.ingest.decode import decode_cloud
 from fusion_data.ingest.recording import Recording
+
+
+#: The baseline views Livox points in place; PointCloud2 layouts vary too much for a minimal view.
+LIVOX_TYPES = ("livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg")
 
 
 @dataclass
@@ -84,6 +89,10 @@ def run_read_bench(path: Path, topic: str = "/livox/lidar", repeats: int = 5, sl
     The two fast ways alternate run by run, so that load from elsewhere on
     the machine falls on both alike.
     """
+    if path.suffix != ".bag" or not path.is_file():
+        raise InputError(f"{path}: the baseline reads ROS1 .bag files (give one, or no path for a synthetic one)")
+    with Recording([path]) as rec:  # before rosbags, whose messages() of no connections yields every message
+        rec.require("LiDAR", topic, LIVOX_TYPES)
     ways = (("rosbags raw + numpy view (baseline)", _rosbags_view, repeats),
             ("fusion Recording + decode_cloud", _ours, repeats),
             ("rosbags deserialise_ros1", _rosbags_deserialise, slow_repeats))
@@ -101,9 +110,11 @@ def run_read_bench(path: Path, topic: str = "/livox/lidar", repeats: int = 5, sl
 
 
 def format_read_table(rows: list[ReadRow]) -> str:
+    """A markdown table; every way must have read the same scans and points (the table says so)."""
     base = rows[0].scans_per_s
-    lines = ["| reader | s (median) | scans/s | points/s | vs baseline |", "|---|---|---|---|---|"]
+    lines = ["| reader | scans | points | s (median) | scans/s | points/s | vs baseline |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.name} | {r.seconds:.3f} | {r.scans_per_s:.0f} | {r.points / r.seconds / 1e6:.2f} M "
-                     f"| {100 * r.scans_per_s / base:.0f} % |")
+        lines.append(f"| {r.name} | {r.scans} | {r.points} | {r.seconds:.3f} | {r.scans_per_s:.0f} "
+                     f"| {r.points / r.seconds / 1e6:.2f} M | {100 * r.scans_per_s / base:.0f} % |")
     return "\n".join(lines)

@@ -98,6 +98,8 @@ def _field_view(layout: PointCloudLayout, name: str) -> np.ndarray:
     itemsize = dt.itemsize
     if offset + itemsize * count > layout.point_step:
         raise WireError(f"field {name!r} ({kind} x{count} at {offset}) does not fit a {layout.point_step}-byte point")
+    if layout.height * layout.width == 0:  # an empty cloud (drivers publish them): numpy refuses the offset view
+        return np.zeros(0, dt)
     arr = np.ndarray(shape=(layout.height, layout.width), dtype=dt, buffer=layout.data, offset=offset,
                      strides=(layout.row_step, layout.point_step))
     return arr.reshape(-1)

@@ -84,7 +84,9 @@ class _RosbagsSource(_Source):
         self.ros1 = ros1
         self.reader = Reader1(path) if ros1 else Reader2(path)
         self.reader.open()
-        self.span = (int(self.reader.start_time), int(self.reader.end_time))
+        # rosbags' end_time is just after the last message; the span holds the last log time itself
+        start, end = int(self.reader.start_time), int(self.reader.end_time)
+        self.span = (start, max(start, end - 1))
         self.topics = {}
         counts: dict[str, int] = {}
         for c in self.reader.connections:
@@ -155,12 +157,17 @@ class _McapSource(_Source):
                 raise ValueError("no summary section")
             self.profile = reader.get_header().profile
             schemas, channels = summary.schemas, summary.channels
-            counts = dict(summary.statistics.channel_message_counts) if summary.statistics else {}
-            if summary.statistics:
-                self.span = (summary.statistics.message_start_time, summary.statistics.message_end_time)
+            stats = summary.statistics
         except Exception as err:  # noqa: BLE001 - any failure to seek means: read sequentially
             self.sequential = True
-            self.profile, schemas, channels, counts, self.damage = self._scan(str(err))
+            self.profile, schemas, channels, counts, cut = self._scan()
+            self.damage = f"{self.path}: summary unusable ({err}); read sequentially, {cut or 'the file ends cleanly'}"
+        else:
+            if stats is not None:
+                counts = dict(stats.channel_message_counts)
+                self.span = (stats.message_start_time, stats.message_end_time)
+            else:  # the Statistics record is optional: count in one pass
+                _, _, _, counts, _ = self._scan()
         self.schemas, self.channels = schemas, channels
         self.topics = {}
         for cid, ch in channels.items():
@@ -173,15 +180,20 @@ class _McapSource(_Source):
             n = counts.get(cid, 0) + (prev.count if prev else 0)
             self.topics[ch.topic] = TopicInfo(ch.topic, name, n, ser, msgdef, fmt)
 
-    def _scan(self, why: str):
-        """Read the file record by record: schemas, channels, message counts, and where it ends."""
-        from mcap.records import Channel, Message, Schema
+    def _scan(self) -> tuple[str, dict, dict, dict[int, int], str | None]:
+        """Read the file record by record: profile, schemas, channels, message counts, and where it breaks.
+
+        Sets ``span``. The last item is None for a whole file, else where the
+        last complete record ends and what came after it.
+        """
+        from mcap.records import Channel, Header, Message, Schema
         from mcap.stream_reader import StreamReader
 
         self.file.seek(0)
         schemas, channels, counts, profile = {}, {}, {}, ""
         first, last = None, 0
-        reason = "the file ends cleanly"
+        good = 0  # end of the last complete record
+        cut = None
         try:
             for rec in StreamReader(self.file, skip_magic=False).records:
                 if isinstance(rec, Schema):
@@ -192,13 +204,15 @@ class _McapSource(_Source):
                     counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
                     first = rec.log_time if first is None else min(first, rec.log_time)
                     last = max(last, rec.log_time)
-                elif hasattr(rec, "profile"):
+                elif isinstance(rec, Header):
                     profile = rec.profile
+                good = self.file.tell()
         except Exception as err:  # noqa: BLE001 - the damage: stop here
-            reason = f"a record is cut off ({type(err).__name__})"
-        damage = f"{self.path}: summary unusable ({why}); read sequentially, {reason}"
+            size = self.path.stat().st_size
+            after = f", after the message logged at {last} ns" if first is not None else ""
+            cut = f"the data ends at byte {good} of {size}{after}: a record is cut off ({type(err).__name__})"
         self.span = (first or 0, last)
-        return profile, schemas, channels, counts, damage
+        return profile, schemas, channels, counts, cut
 
     def read(self, topics: set[str], start_ns: int | None, stop_ns: int | None) -> Iterator[RawMessage]:
         wanted = {cid: ch for cid, ch in self.channels.items() if ch.topic in topics}
@@ -224,12 +238,15 @@ class _McapSource(_Source):
 
         self.file.seek(0)
         reader = make_reader(self.file)
-        for _, ch, msg in reader.iter_messages(topics=[ch.topic for ch in wanted.values()], start_time=start_ns,
-                                               end_time=stop_ns, log_time_order=True):
+        for _, ch, msg in reader.iter_messages(topics=[ch.topic for ch in wanted.values()], starting_at=start_ns,
+                                               ending_before=stop_ns, log_time_order=True):
             yield RawMessage(ch.topic, names[ch.id], msg.log_time, msg.data, ser[ch.id])
 
     def close(self) -> None:
         self.file.close()
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def _mcap_profile(path: Path) -> str:
@@ -271,6 +288,9 @@ def _open_source(path: Path) -> _Source:
             except Ros1FormatError as bad:
                 raise InputError(str(bad)) from None
     if suffix == ".mcap":
+        with open(path, "rb") as f:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                raise InputError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
         if _mcap_profile(path) == "ros2":
             try:
                 return _RosbagsSource(path, ros1=False)
@@ -301,6 +321,8 @@ class Recording:
             raise InputError("no recording files given")
         self.paths = [Path(p) for p in paths]
         self.name = name or _recording_name(self.paths[0])
+        #: how errors name the recording: its (first) file
+        self.where = str(self.paths[0]) + (f" (and {len(self.paths) - 1} more files)" if len(self.paths) > 1 else "")
         self.sources: list[_Source] = []
         try:
             for p in self.paths:
@@ -351,9 +373,9 @@ class Recording:
         right = [t for t, i in sorted(self.topics.items()) if i.msgtype in types]
         hint = f"; topics of a right type: {', '.join(right)}" if right else f"; none has a type of {', '.join(types)}"
         if info is None:
-            raise InputError(f"{self.name}: {role} topic {topic!r} is not in the recording{hint} "
+            raise InputError(f"{self.where}: {role} topic {topic!r} is not in the recording{hint} "
                              f"(recording topics: {listing})")
-        raise InputError(f"{self.name}: {role} topic {topic!r} is {info.msgtype}, expected one of "
+        raise InputError(f"{self.where}: {role} topic {topic!r} is {info.msgtype}, expected one of "
                          f"{', '.join(types)}{hint}")
 
     def messages(self, topics: Iterable[str], start_ns: int | None = None,
@@ -389,7 +411,7 @@ class Recording:
             else:
                 store = _fallback_store(info.serialization)
         except Exception as err:  # noqa: BLE001 - name the channel that failed
-            raise InputError(f"{self.name}: cannot parse the message definition of {topic} [{info.msgtype}]: "
+            raise InputError(f"{self.where}: cannot parse the message definition of {topic} [{info.msgtype}]: "
                              f"{str(err).splitlines()[0]}") from None
         self._stores[topic] = store
         return store
