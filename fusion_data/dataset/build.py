@@ -538,7 +538,8 @@ def suggest_subset(stats: dict[str, float]) -> str:
 
 def _fingerprint(cfg: BuildConfig, rig: Rig, entries: list[Entry]) -> str:
     doc = {"config": cfg.model_dump(mode="json"), "rig": rig.model_dump(mode="json"),
-           "recordings": [{"name": e.name, "paths": [str(p) for p in e.paths], "subset": e.subset, "split": e.split}
+           "recordings": [{"name": e.name, "paths": [str(Path(p).resolve()) for p in e.paths], "subset": e.subset,
+                            "split": e.split}
                           for e in entries]}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
@@ -719,7 +720,7 @@ def _finish(out: Path, entries: list[Entry], jobs: list[Job], results: list[JobR
         files = []
         for p in e.paths:
             digest, size = _sha256(p)
-            files.append({"path": str(p), "sha256": digest, "bytes": size})
+            files.append({"path": str(Path(p).resolve()), "sha256": digest, "bytes": size})
         n = sum(1 for r in rows if r[3] == e.name)
         recordings.append({"name": e.name, "subset": e.subset, "split": e.split or "by frame", "notes": e.notes,
                            "files": files, "samples": n})

@@ -139,6 +139,8 @@ def decode_pointcloud2(data: bytes | memoryview, cdr: bool) -> Cloud:
     return Cloud(layout.stamp_ns, layout.frame_id, xyz, _point_offsets(layout))
 
 
+_F4 = {o: np.dtype(o + "f4") for o in "<>"}
+_U4 = {o: np.dtype(o + "u4") for o in "<>"}
 _ROS1_HEADER = struct.Struct("<4I")  # seq, stamp sec, stamp nsec, frame_id length
 _ROS1_LIVOX = struct.Struct("<QIB3xI")  # timebase, point_num, lidar_id, rsvd[3], points length
 
@@ -180,8 +182,8 @@ def decode_livox(data: bytes | memoryview, cdr: bool) -> Cloud:
     if n == 0:
         return Cloud(stamp, frame, np.zeros((0, 3), np.float32), np.zeros(0, np.int64))
     # x, y, z are consecutive float32 after offset_time: one strided (n, 3) view, one copy
-    xyz = np.ndarray((n, 3), np.dtype(order + "f4"), block, offset=first + 4, strides=(stride, 4)).astype(np.float32)
-    offsets = np.ndarray((n,), np.dtype(order + "u4"), block, offset=first, strides=(stride,)).astype(np.int64)
+    xyz = np.ndarray((n, 3), _F4[order], block, offset=first + 4, strides=(stride, 4)).astype(np.float32)
+    offsets = np.ndarray((n,), _U4[order], block, offset=first, strides=(stride,)).astype(np.int64)
     return Cloud(stamp, frame, xyz, offsets + (timebase - stamp))
 
 

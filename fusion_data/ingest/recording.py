@@ -21,6 +21,7 @@ import heapq
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -41,9 +42,12 @@ class TopicInfo:
     msgdef_format: str  # "msg" or "idl"
 
 
-@dataclass(frozen=True)
-class RawMessage:
-    """One message as stored: topic, type, log time (ns), bytes, serialisation."""
+class RawMessage(NamedTuple):
+    """One message as stored: topic, type, log time (ns), bytes, serialisation.
+
+    A named tuple: one is made per message, and a frozen dataclass costs
+    several times as much to create.
+    """
 
     topic: str
     msgtype: str
