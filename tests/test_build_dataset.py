@@ -200,6 +200,7 @@ def test_resume_after_kill_gives_the_same_dataset(recording, tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         assert not (out / "dataset.yaml").exists(), "the build finished before the kill; use a longer recording"
+        (out / "rgb" / f".half.png.{proc.pid}.tmp").write_bytes(b"\x89PNG")  # as if killed inside a write
         resumed = _cli("-q", "build-dataset", rec, "--subset", "GL", "--split", "train", "--k", "10", "--out", out,
                        "--resume")
         assert resumed.returncode == 0, resumed.stderr
@@ -350,6 +351,35 @@ def test_truncated_bag_builds_what_is_before_the_damage(recording, tmp_path):
     whole = _build([src], tmp_path / "whole", name="cut")
     assert 0 < len(ds.rows) < whole.samples
     assert [r.id for r in ds.rows] == [r.id for r in Dataset(whole.out).rows][: len(ds.rows)]
+
+
+_PEAK_RSS = """
+import resource, sys
+from pathlib import Path
+from fusion_data.dataset.build import build_dataset
+from fusion_data.dataset.config import BuildConfig
+from fusion_data.dataset.manifest import Entry
+from fusion_data.rig import load_rig
+s = build_dataset([Entry([Path(sys.argv[1])], "GL", "train")], load_rig("bit-mid40-zed2"), BuildConfig(k=40),
+                  Path(sys.argv[2]))
+print(s.samples, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+@pytest.mark.slow
+def test_memory_stays_bounded_whatever_the_recording_length(recording, tmp_path):
+    """Peak memory of a build does not grow with the recording: the buffers hold k scans and the pose window."""
+    peaks = {}
+    for seconds in (2.0, 10.0):
+        rec = recording(format="bag", duration_s=seconds, seed=47).path
+        res = subprocess.run([sys.executable, "-c", _PEAK_RSS, str(rec), str(tmp_path / f"ds{seconds}")],
+                             capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr
+        samples, peak_kb = map(int, res.stdout.split())
+        peaks[seconds] = (samples, peak_kb / 1024)
+    (n_short, short), (n_long, long) = peaks[2.0], peaks[10.0]
+    assert n_long > 4 * n_short  # five times the recording (the first 0.4 s build no sample)
+    assert long < short + 40, f"peak RSS {short:.0f} MB for 2 s, {long:.0f} MB for 10 s"
 
 
 def test_missing_and_wrong_topics_are_explained(recording, tmp_path):

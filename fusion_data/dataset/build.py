@@ -325,8 +325,12 @@ class _SampleWriter:
             self.pool.shutdown(wait=True)
 
 
-def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = False) -> JobResult:
-    """Build one job's samples into ``out`` (its part list records each finished sample)."""
+def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = False,
+            position: int = 0) -> JobResult:
+    """Build one job's samples into ``out`` (its part list records each finished sample).
+
+    ``progress`` shows a bar at line ``position`` (one line per parallel worker).
+    """
     t_start = time.perf_counter()
     result = JobResult(job.key, job.name, job.chunk)
     parts = out / BUILD_DIR / "parts"
@@ -365,30 +369,38 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
         start = None if job.start_ns is None else job.start_ns - preroll
         stop = None if job.stop_ns is None else job.stop_ns + hold + tol
         total = rec.topics[cam_topic].count
+        if job.start_ns is not None:  # a chunk: its share of the frames, for the bar
+            t0, t1 = rec.span_ns
+            total = round(total * (job.stop_ns - job.start_ns) / max(t1 - t0 + 1, 1))  # type: ignore[operator]
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, unit="frame", desc=job.name, leave=False)
+            desc = job.name if job.start_ns is None else f"{job.name} [{job.chunk + 1}]"
+            bar = tqdm(total=total, unit="frame", desc=desc, leave=False, position=position)
         part.parent.mkdir(parents=True, exist_ok=True)
         with open(part, "a", newline="", encoding="utf-8") as part_file:
             writer = _SampleWriter(out, part_file)
 
+            def in_chunk(t: int) -> bool:
+                return job.start_ns is None or job.start_ns <= t < job.stop_ns  # type: ignore[operator]
+
             def build_frame(msg) -> None:
                 nonlocal stride_count
-                result.frames += 1
-                if bar is not None:
-                    bar.update(1)
                 try:
                     obj = rec.deserialize(msg)
                     raw_stamp, bgr = image_to_bgr(obj)
                 except (FusionError, ValueError, cv2.error) as err:
-                    _skip(result, skipped, "image_decode", f"{job.name}: frame logged at {msg.log_ns}: {err}")
+                    if in_chunk(msg.log_ns):  # no stamp: the log time says which chunk counts it
+                        result.frames += 1
+                        _skip(result, skipped, "image_decode", f"{job.name}: frame logged at {msg.log_ns}: {err}")
                     return
                 t = raw_stamp + off.camera_ns
-                if job.start_ns is not None and not (job.start_ns <= t < job.stop_ns):  # type: ignore[operator]
-                    result.frames -= 1
+                if not in_chunk(t):  # a frame of the chunk before, read for this chunk's scans
                     return
+                result.frames += 1
+                if bar is not None:
+                    bar.update(1)
                 if t in seen_frames:
                     _skip(result, skipped, "duplicate_stamp", f"{job.name}: two frames at {t} ns")
                     return
@@ -575,6 +587,10 @@ def _prepare_out(out: Path, fingerprint: str, resume: bool, overwrite: bool) -> 
                              "--overwrite to replace it, or another --out")
     for name in ("rgb", "xyz", "labels", f"{BUILD_DIR}/parts"):
         (out / name).mkdir(parents=True, exist_ok=True)
+    # files a killed build was writing (write_atomic's temporary names): never part of the dataset
+    for folder in (out, out / "rgb", out / "xyz", out / "labels", out / BUILD_DIR, out / BUILD_DIR / "parts"):
+        for tmp in folder.glob(".*.tmp"):
+            tmp.unlink()
     write_atomic(state, json.dumps({"fingerprint": fingerprint}).encode())
     return True
 
@@ -681,7 +697,8 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
         # fork where there is one: the workers start at once with the compiled kernels loaded
         method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method)) as pool:
-            for res in pool.map(_run_job_star, [(job, rig, cfg, out, False) for job in todo]):
+            args = [(job, rig, cfg, out, progress, i % workers) for i, job in enumerate(todo)]
+            for res in pool.map(_run_job_star, args):
                 results[res.key] = res
                 say(_job_line(res))
     ordered = [results[j.key] for j in jobs]
