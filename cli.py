@@ -60,6 +60,15 @@ def _main(
 ) -> None:
     _settings.quiet = quiet
     _settings.debug = debug
+    if not debug:
+        import warnings
+
+        warnings.showwarning = _show_warning
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001 - warnings' API
+    """Library warnings as one line, like errors (``--debug`` keeps Python's form with the source line)."""
+    typer.echo(f"fusion: warning: {message}", err=True)
 
 
 def _say(text: str) -> None:

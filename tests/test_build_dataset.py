@@ -244,6 +244,12 @@ def test_split_by_frame_warns_and_splits(recording, tmp_path):
         s = build_dataset([Entry([recording(format="bag").path], "GL", name="flight")], RIG, cfg, tmp_path / "ds")
     splits = {r.split for r in Dataset(s.out).rows}
     assert len(splits) >= 2
+    # on the command line the warning is one line, as errors are
+    res = _cli("build-dataset", recording(format="bag").path, "--subset", "GL", "--k", "10", "--split-by-frame",
+               "--out", tmp_path / "cli")
+    assert res.returncode == 0, res.stderr
+    warning = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(warning) == 1 and warning[0].startswith("fusion: warning: splitting by frame")
 
 
 # -- bad input -----------------------------------------------------------------------------------
