@@ -230,6 +230,9 @@ def test_output_folder_rules(recording, tmp_path):
     with pytest.raises(StateError, match="not a fusion dataset"):
         _build([a], foreign, overwrite=True)
     assert (foreign / "holiday.jpg").exists()
+    (tmp_path / "a-file").write_text("x")
+    with pytest.raises(StateError, match="is a file"):
+        _build([a], tmp_path / "a-file")
 
 
 def test_untagged_recording_gets_a_suggested_subset(recording, tmp_path):
@@ -397,6 +400,7 @@ def test_missing_and_wrong_topics_are_explained(recording, tmp_path):
     res = _cli("build-dataset", rec, "--subset", "GL", "--rig", rig_file, "--out", tmp_path / "a")
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert "'/livox/lidr' is not in the recording" in res.stderr and "right type: /livox/lidar" in res.stderr
+    assert str(rec) in res.stderr and not (tmp_path / "a").exists()  # names the file; nothing written
     doc["topics"]["lidar"] = RIG.topics.lidar
     doc["topics"]["pose"] = RIG.topics.imu
     rig_file.write_text(yaml.safe_dump(doc))

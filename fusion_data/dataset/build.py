@@ -62,7 +62,7 @@ from fusion_data.ingest.decode import (
     image_to_bgr,
     poses_of,
 )
-from fusion_data.ingest.recording import Recording
+from fusion_data.ingest.recording import Recording, TopicInfo
 from fusion_data.preprocess.accumulate import Scan
 from fusion_data.preprocess.camera import CameraModel
 from fusion_data.preprocess.geometry import invert
@@ -240,6 +240,22 @@ def _camera_topic(rec: Recording, rig: Rig) -> str:
     return topic
 
 
+def _topics(rec: Recording, rig: Rig, cfg: BuildConfig) -> tuple[str, TopicInfo, TopicInfo, TopicInfo | None]:
+    """The camera topic and the LiDAR, pose and (automatic labels) target-pose topics, checked by type.
+
+    Raises:
+        InputError: a topic is missing or of the wrong type (with the recording's topics).
+    """
+    cam_topic = _camera_topic(rec, rig)
+    rec.require("camera", cam_topic, CAMERA_TYPES)
+    lidar = rec.require("lidar", rig.topics.lidar, LIDAR_TYPES)
+    pose = rec.require("pose", rig.topics.pose, POSE_TYPES)
+    target = None
+    if cfg.labels.source == "topic":
+        target = rec.require("target pose", cfg.labels.topic, POSE_TYPES)  # type: ignore[arg-type]
+    return cam_topic, lidar, pose, target
+
+
 def _done_rows(part: Path) -> list[list[str]]:
     """Complete rows of a part list (a line cut by a kill is dropped, and the file truncated to match)."""
     if not part.exists():
@@ -349,13 +365,7 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
 
     with Recording(job.paths, name=job.name) as rec:
         result.damage = rec.damage
-        cam_topic = _camera_topic(rec, rig)
-        rec.require("camera", cam_topic, CAMERA_TYPES)
-        lidar_info = rec.require("lidar", rig.topics.lidar, LIDAR_TYPES)
-        pose_info = rec.require("pose", rig.topics.pose, POSE_TYPES)
-        target_info = None
-        if cfg.labels.source == "topic":
-            target_info = rec.require("target pose", cfg.labels.topic, POSE_TYPES)  # type: ignore[arg-type]
+        cam_topic, lidar_info, pose_info, target_info = _topics(rec, rig, cfg)
         labeler = _Labeler(cfg, job, camera, rig)
         topics = {cam_topic, lidar_info.topic, pose_info.topic} | ({target_info.topic} if target_info else set())
 
@@ -562,6 +572,8 @@ def _prepare_out(out: Path, fingerprint: str, resume: bool, overwrite: bool) -> 
     Returns False when ``resume`` finds the same build already finished.
     """
     state = out / BUILD_DIR / "state.json"
+    if out.exists() and not out.is_dir():
+        raise StateError(f"{out}: is a file, not a dataset folder; choose another --out")
     if out.exists() and any(out.iterdir()):
         ours = (out / "dataset.yaml").is_file() or state.is_file()
         if overwrite:
@@ -668,6 +680,9 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
                       "splits: test results will be optimistic", stacklevel=2)
         for e in entries:
             e.split = None
+    for e in entries:  # every recording opens and has its topics before anything is written
+        with Recording(e.paths, name=e.name) as rec:
+            _topics(rec, rig, cfg)
     out = Path(out)
     fingerprint = _fingerprint(cfg, rig, entries)
     if not _prepare_out(out, fingerprint, resume, overwrite):
