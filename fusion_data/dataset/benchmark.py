@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fusion_data.dataset.build import build_dataset
-from fusion_data.dataset.config import BuildConfig, LabelConfig
+from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.labels import Box
 from fusion_data.dataset.manifest import Entry
 from fusion_data.dataset.reader import Dataset
@@ -114,10 +114,11 @@ def label_agreement(path: Path, rig: Rig, cfg: BuildConfig, target_topic: str, m
                     folder: Path | None = None) -> LabelAgreement:
     """Build ``path`` with true and with automatic labels and compare the boxes frame by frame."""
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
-        truth = build_dataset(_entries([path]), rig, cfg.model_copy(update={"labels": LabelConfig(source="truth")}),
-                              Path(tmp) / "truth")
-        auto = build_dataset(_entries([path]), rig, cfg.model_copy(update={"labels": LabelConfig(
-            source="topic", topic=target_topic)}), Path(tmp) / "auto")
+        def labelled(**labels: str) -> BuildConfig:  # the configured target model and box floor, another source
+            return cfg.model_copy(update={"labels": cfg.labels.model_copy(update=labels)})
+
+        truth = build_dataset(_entries([path]), rig, labelled(source="truth"), Path(tmp) / "truth")
+        auto = build_dataset(_entries([path]), rig, labelled(source="topic", topic=target_topic), Path(tmp) / "auto")
         a, b = Dataset(truth.out), Dataset(auto.out)
         autos = {r.id: r for r in b.rows}
         ious, missed = [], 0

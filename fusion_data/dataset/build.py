@@ -51,7 +51,7 @@ from fusion_data.dataset.format import (
     write_atomic,
     write_png,
 )
-from fusion_data.dataset.labels import Box, parse_yolo, read_coco, read_label_dir, to_yolo_lines
+from fusion_data.dataset.labels import Box, read_coco, read_label_dir, to_yolo_lines
 from fusion_data.dataset.manifest import Entry, assign_splits
 from fusion_data.errors import FusionError, InputError, StateError
 from fusion_data.ingest.decode import (
@@ -148,12 +148,13 @@ class _Labeler:
         self.cfg, self.camera = cfg, camera
         self.source = cfg.labels.source
         self.truth: dict[int, list[Box]] = {}
-        self.coco: dict[str, list[Box]] | None = None
+        self.imported: dict[str, list[Box]] = {}
         self.problems: list[str] = []
         if self.source == "truth":
             self._load_truth(Path(job.paths[0]))
-        elif self.source == "dir" and Path(cfg.labels.path).suffix.lower() == ".json":  # type: ignore[arg-type]
-            self.coco_path = Path(cfg.labels.path)  # type: ignore[arg-type]
+        elif self.source == "dir":
+            self.imported = read_imported_labels(Path(cfg.labels.path), camera.width, camera.height,  # type: ignore[arg-type]
+                                                 cfg.classes)
         elif self.source == "topic":
             self.points = target_points(cfg.labels.target)
             T_cam_lidar = rig.extrinsics.T_cam_lidar.matrix()
@@ -189,40 +190,31 @@ class _Labeler:
             T = self.T_cam_body @ invert(T_world_body) @ T_world_target  # type: ignore[arg-type]
             box = project_target(self.points, T, self.camera, 0, self.cfg.labels.min_box_px)
             return [box] if box is not None else []
-        # labels made in a tool: YOLO files named by sample id, or a COCO file
-        if getattr(self, "coco_path", None) is not None:
-            if self.coco is None:
-                self.coco = read_coco(self.coco_path, None, self.camera.width, self.camera.height, self.cfg.classes)
-            if sid not in self.coco:
-                self.problems.append(f"{self.coco_path}: no image entry for sample {sid}")
-                return None
-            return self.coco[sid]
-        f = Path(self.cfg.labels.path) / f"{sid}.txt"  # type: ignore[arg-type]
-        if not f.is_file():
-            self.problems.append(f"{f}: missing (every sample needs a label file; an empty file is a negative)")
-            return None
-        boxes, bad = parse_yolo(f.read_text(encoding="utf-8"), self.camera.width, self.camera.height,
-                                len(self.cfg.classes), str(f))
-        self.problems += bad
-        return None if bad else boxes
+        # labels made in a tool (read and checked once for the job)
+        boxes = self.imported.get(sid)
+        if boxes is None:
+            path = Path(self.cfg.labels.path)  # type: ignore[arg-type]
+            self.problems.append(f"{path}: no image entry for sample {sid}" if path.suffix.lower() == ".json" else
+                                 f"{path / sid}.txt: missing (every sample needs a label file; an empty file is a "
+                                 "negative)")
+        return boxes
 
 
-def _check_labels(path: Path, rig: Rig, classes: list[str]) -> None:
-    """Every label file of a folder, or the whole COCO file, checked before the build writes anything.
+def read_imported_labels(path: Path, width: int, height: int, classes: list[str]) -> dict[str, list[Box]]:
+    """Boxes by sample id of a labelling tool's YOLO folder (``<id>.txt``) or COCO JSON, every file checked.
 
-    Which samples need a label is known only as frames build; a missing one is
-    reported at the end (and that sample left for ``--resume``).
+    The build reads them before it writes anything (so bad labels stop it at
+    once) and once per job. Which samples need a label is known only as frames
+    build: a missing one is reported at the end, that sample left for ``--resume``.
 
     Raises:
         InputError: the folder or file is missing, or any label in it is bad (all listed).
     """
-    w, h = rig.camera.width, rig.camera.height
     if path.suffix.lower() == ".json":
-        read_coco(path, None, w, h, classes)
-        return
+        return read_coco(path, None, width, height, classes)
     if not path.is_dir():
         raise InputError(f"{path}: no such label folder (YOLO files named by sample id, or a COCO .json)")
-    read_label_dir(path, sorted(f.stem for f in path.glob("*.txt")), w, h, len(classes))
+    return read_label_dir(path, sorted(f.stem for f in path.glob("*.txt")), width, height, len(classes))
 
 
 def _frame_split(sid: str, ratios: list[float], seed: int) -> str:
@@ -672,7 +664,7 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
                              "--auto-label TOPIC or --no-labels")
         cfg = cfg.model_copy(update={"labels": cfg.labels.model_copy(update={"source": "truth"})})
     if cfg.labels.source == "dir":
-        _check_labels(Path(cfg.labels.path), rig, cfg.classes)  # type: ignore[arg-type]
+        read_imported_labels(Path(cfg.labels.path), rig.camera.width, rig.camera.height, cfg.classes)  # type: ignore[arg-type]
     if cfg.splits.by == "recording":
         assign_splits(entries, tuple(cfg.splits.ratios), cfg.splits.seed)  # type: ignore[arg-type]
     else:
@@ -733,12 +725,10 @@ def _job_line(r: JobResult) -> str:
 def _finish(out: Path, entries: list[Entry], jobs: list[Job], results: list[JobResult], rig: Rig,
             cfg: BuildConfig, fingerprint: str, seconds: float) -> BuildSummary:
     """Merge the part lists into samples.csv, write dataset.yaml and build_report.json."""
-    rows = []
     parts = out / BUILD_DIR / "parts"
-    for job in jobs:
-        job_rows = _done_rows(parts / f"{job.key}.csv")
-        rows += sorted(job_rows, key=lambda r: (job.index, int(r[4])))
-    rows.sort(key=lambda r: ([e.name for e in entries].index(r[3]), int(r[4])))
+    rows = [row for job in jobs for row in _done_rows(parts / f"{job.key}.csv")]
+    order = {e.name: i for i, e in enumerate(entries)}
+    rows.sort(key=lambda r: (order[r[3]], int(r[4])))  # recordings in manifest order, frames in time order
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(SAMPLE_COLUMNS)
@@ -747,15 +737,15 @@ def _finish(out: Path, entries: list[Entry], jobs: list[Job], results: list[JobR
     counts = {s: {sp: 0 for sp in SPLITS} for s in SUBSETS}
     for r in rows:
         counts[r[2]][r[1]] += 1
+    per_recording = Counter(r[3] for r in rows)
     recordings = []
     for e in entries:
         files = []
         for p in e.paths:
             digest, size = _sha256(p)
             files.append({"path": str(Path(p).resolve()), "sha256": digest, "bytes": size})
-        n = sum(1 for r in rows if r[3] == e.name)
         recordings.append({"name": e.name, "subset": e.subset, "split": e.split or "by frame", "notes": e.notes,
-                           "files": files, "samples": n})
+                           "files": files, "samples": per_recording[e.name]})
     doc = {
         "format_version": FORMAT_VERSION,
         "classes": cfg.classes,

@@ -93,8 +93,8 @@ class Dataset:
                     rows.append(SampleRow(r["id"], r["split"], r["subset"], r["source"], int(r["stamp_ns"]),
                                           int(r["n_points"]), int(r["xyz_pixels"]), int(r["n_boxes"]), r["rgb"],
                                           r["xyz"], r["label"]))
-                except (TypeError, ValueError) as err:
-                    raise InputError(f"{path}:{i}: a short row or a value that is not an integer ({err})") from None
+                except ValueError as err:
+                    raise InputError(f"{path}:{i}: a value that is not an integer ({err})") from None
         return rows
 
     def __len__(self) -> int:
