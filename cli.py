@@ -228,6 +228,78 @@ def inspect(
         _say(f"preview: {make_preview(ds, preview)}")
 
 
+def _imgsz(text: str) -> tuple[int, int]:
+    """``512`` or ``672x384`` -> (width, height)."""
+    from fusion_data.errors import ConfigError
+
+    try:
+        parts = [int(v) for v in text.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ConfigError(f"--imgsz {text!r}: expected N or WxH, e.g. 512 or 672x384")
+    return (parts[0], parts[-1])
+
+
+@app.command()
+def train(
+    dataset: Path = typer.Argument(..., help="Dataset folder (format version 1)."),
+    modality: Literal["fused", "rgb", "xyz"] = typer.Option("fused", "--modality", "-m",
+                                                            help="fused: RGBXYZ (6 channels); rgb: vision only; "
+                                                            "xyz: LiDAR only."),
+    model: str = typer.Option("full", "--model", help="Model preset (full, small, nano) or YAML."),
+    config: str = typer.Option("default", "--config", help="Training preset (default, cpu) or YAML."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Run folder.", show_default="runs/<modality>"),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (with --resume: a new total)."),
+    imgsz: str | None = typer.Option(None, "--imgsz", help="Input size: N or WxH, multiples of 32."),
+    batch: int | None = typer.Option(None, "--batch", min=1, help="Images per step over all processes."),
+    workers: int | None = typer.Option(None, "--workers", min=0, help="Loader processes per training process."),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+    weights: Path | None = typer.Option(None, "--weights", help="Initial weights: darknet .weights / .conv.N, or "
+                                        "a checkpoint of any modality."),
+    anchors: Literal["config", "auto"] = typer.Option("config", "--anchors", help="config: the model's; auto: "
+                                                      "k-means on the training labels."),
+    resume: Path | None = typer.Option(None, "--resume", help="Continue the run in this folder from last.pt."),
+    seed: int | None = typer.Option(None, "--seed", help="Data order, augmentation and initialisation seed."),
+    tensorboard: bool = typer.Option(False, "--tensorboard", help="Also write TensorBoard scalars to RUN/tb."),
+    show_config: bool = typer.Option(False, "--show-config", help="Print the resolved configs and exit."),
+) -> None:
+    """Train Gaussian YOLOv3 on the dataset's train split, validating mAP-50 on val every epoch."""
+    from fusion_data.config import dump_yaml, load_model, resolve_preset, validate
+    from fusion_data.errors import ConfigError
+
+    from fusion_train.config import ModelConfig, TrainConfig
+
+    if resume is not None:
+        given = [name for name, v in (("--model", model != "full"), ("--config", config != "default"),
+                                      ("--imgsz", imgsz), ("--batch", batch), ("--weights", weights),
+                                      ("--anchors", anchors != "config"), ("--seed", seed),
+                                      ("--workers", workers)) if v]
+        if given:
+            raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(given)}")
+        if out is not None and out.resolve() != resume.resolve():
+            raise ConfigError("--resume RUN writes into RUN; drop --out or give the same folder")
+    model_cfg = load_model(ModelConfig, resolve_preset("model", model))
+    data = load_model(TrainConfig, resolve_preset("train", config)).model_dump()
+    data.update({k: v for k, v in {"epochs": epochs, "batch": batch, "workers": workers, "seed": seed}.items()
+                 if v is not None})
+    if imgsz is not None:
+        data["imgsz"] = _imgsz(imgsz)
+    cfg = validate(TrainConfig, data, "command-line options")
+    if show_config:
+        typer.echo(dump_yaml(model_cfg) + "---\n" + dump_yaml(cfg), nl=False)
+        return
+    from fusion_train.trainer import train as run
+
+    run_dir = resume if resume is not None else (out if out is not None else Path("runs") / modality)
+    summary = run(dataset, modality, model_cfg, cfg, run_dir, device=device, weights=weights,
+                  resume=resume is not None, anchors=anchors, progress=_settings.progress, say=_say,
+                  tensorboard=tensorboard, epochs=epochs if resume is not None else None)
+    best = "no validation" if summary.best_map50 is None else f"best val mAP-50 {summary.best_map50:.4f}"
+    _say(f"wrote {summary.best} and {summary.last}: {summary.epochs} epochs in {summary.seconds:.1f} s "
+         f"({summary.images_per_s:.1f} img/s), {best}")
+
+
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",
                     no_args_is_help=True)
 app.add_typer(bench, name="bench")

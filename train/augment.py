@@ -1,0 +1,137 @@
+"""Augmentations that keep the RGB image and the XYZ image of a sample consistent (numpy / OpenCV only).
+
+A sample here is a BGR uint8 image, an XYZ float32 image in metres (0 where
+there is no LiDAR data) of the same size, and boxes as an (N, 5) array
+``class, x0, y0, x1, y1`` in pixel-edge coordinates (the left edge of the
+image is x = 0, the right edge x = width).
+
+- ``hflip``: mirrors the scene. The image columns reverse and, because the
+  LiDAR y axis points left, the y coordinate of every XYZ pixel changes sign
+  (x forward and z up stay). This is exact for a camera whose optical axis
+  lies in the LiDAR's x-z plane, and close for the default rig (the LiDAR
+  axis is 0.6 degrees off that plane, the principal point 8 px off centre).
+- ``affine``: one scale and translation applied to both images (and used for
+  the letterbox): RGB with bilinear interpolation, XYZ with nearest-neighbour,
+  because interpolating between a near and a far surface, or between data
+  and no data, would invent points that no surface holds. Coordinates keep
+  their values: zooming stands for a change of image scale, not of range.
+- ``hsv``: hue, saturation and exposure jitter of the RGB image only
+  (darknet's defaults 0.1, 1.5, 1.5); XYZ is a measurement, not a colour.
+- ``mosaic``: four samples in the quadrants of one, each already letterboxed
+  to a quadrant (boxes cut at the quadrant borders).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+#: RGB value of the letterbox padding (darknet pads with 0.5 grey); XYZ padding is 0, no data.
+PAD_BGR = (127, 127, 127)
+#: Boxes cut by a border are dropped below this size (pixels) or this fraction of their area.
+MIN_BOX_PX = 2.0
+MIN_BOX_AREA_KEPT = 0.2
+
+
+def hflip(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mirror the scene left-right: columns reversed, LiDAR y negated, boxes mirrored."""
+    width = bgr.shape[1]
+    xyz = xyz[:, ::-1].copy()
+    xyz[..., 1] *= -1.0
+    boxes = boxes.copy()
+    boxes[:, [1, 3]] = width - boxes[:, [3, 1]]
+    return bgr[:, ::-1].copy(), xyz, boxes
+
+
+def hsv(bgr: np.ndarray, rng: np.random.Generator, hue: float, saturation: float, exposure: float) -> np.ndarray:
+    """Random hue shift and saturation / exposure factors, each factor in [1/f, f] (log-uniform)."""
+    if hue == 0 and saturation == 1 and exposure == 1:
+        return bgr
+    h, s, v = cv2.split(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV))
+    dh = rng.uniform(-hue, hue) * 180.0
+    fs = float(np.exp(rng.uniform(-np.log(saturation), np.log(saturation))))
+    fv = float(np.exp(rng.uniform(-np.log(exposure), np.log(exposure))))
+    lut = np.arange(256, dtype=np.float32)
+    h = cv2.LUT(h, ((lut + dh) % 180).astype(np.uint8))
+    s = cv2.LUT(s, np.clip(lut * fs, 0, 255).astype(np.uint8))
+    v = cv2.LUT(v, np.clip(lut * fv, 0, 255).astype(np.uint8))
+    return cv2.cvtColor(cv2.merge([h, s, v]), cv2.COLOR_HSV2BGR)
+
+
+def affine(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray, scale: float, shift: tuple[float, float],
+           out_wh: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Map both images by ``p' = scale * p + shift`` (edge coordinates) onto an ``out_wh`` canvas.
+
+    Returns the warped BGR and XYZ images and the boxes, clipped to the canvas;
+    boxes left smaller than :data:`MIN_BOX_PX` or with less than
+    :data:`MIN_BOX_AREA_KEPT` of their area are dropped.
+    """
+    # OpenCV samples at pixel centres: p_c = p_e - 0.5
+    tx = shift[0] + 0.5 * scale - 0.5
+    ty = shift[1] + 0.5 * scale - 0.5
+    m = np.array([[scale, 0.0, tx], [0.0, scale, ty]])
+    w, h = out_wh
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+    out_bgr = cv2.warpAffine(bgr, m, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=PAD_BGR)
+    out_xyz = cv2.warpAffine(xyz, m, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=(0, 0, 0))
+    return out_bgr, out_xyz, transform_boxes(boxes, scale, shift, out_wh)
+
+
+def transform_boxes(boxes: np.ndarray, scale: float, shift: tuple[float, float],
+                    out_wh: tuple[int, int]) -> np.ndarray:
+    """Boxes under ``p' = scale * p + shift``, clipped to the canvas, small remnants dropped."""
+    if not len(boxes):
+        return boxes.reshape(0, 5)
+    b = boxes.astype(np.float64).copy()
+    b[:, [1, 3]] = b[:, [1, 3]] * scale + shift[0]
+    b[:, [2, 4]] = b[:, [2, 4]] * scale + shift[1]
+    area = (b[:, 3] - b[:, 1]) * (b[:, 4] - b[:, 2])
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, out_wh[0])
+    b[:, [2, 4]] = b[:, [2, 4]].clip(0, out_wh[1])
+    bw, bh = b[:, 3] - b[:, 1], b[:, 4] - b[:, 2]
+    keep = (bw >= MIN_BOX_PX) & (bh >= MIN_BOX_PX) & (bw * bh >= MIN_BOX_AREA_KEPT * np.maximum(area, 1e-12))
+    return b[keep]
+
+
+def letterbox_params(src_wh: tuple[int, int], out_wh: tuple[int, int]) -> tuple[float, tuple[float, float]]:
+    """Scale and shift that fit an image into ``out_wh`` keeping its aspect ratio, centred."""
+    s = min(out_wh[0] / src_wh[0], out_wh[1] / src_wh[1])
+    return s, ((out_wh[0] - s * src_wh[0]) / 2, (out_wh[1] - s * src_wh[1]) / 2)
+
+
+def random_affine(src_wh: tuple[int, int], out_wh: tuple[int, int], rng: np.random.Generator, scale: float,
+                  translate: float) -> tuple[float, tuple[float, float]]:
+    """The letterbox, zoomed by a factor in [1 - scale, 1 + scale] and shifted by up to ``translate`` x size."""
+    s, (dx, dy) = letterbox_params(src_wh, out_wh)
+    z = rng.uniform(1 - scale, 1 + scale) if scale else 1.0
+    cx, cy = out_wh[0] / 2, out_wh[1] / 2
+    # zoom about the canvas centre, then shift
+    dx = cx + (dx - cx) * z + (rng.uniform(-translate, translate) * out_wh[0] if translate else 0.0)
+    dy = cy + (dy - cy) * z + (rng.uniform(-translate, translate) * out_wh[1] if translate else 0.0)
+    return s * z, (dx, dy)
+
+
+def mosaic(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], out_wh: tuple[int, int],
+           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four (bgr, xyz, boxes) samples letterboxed into the quadrants around a random centre."""
+    w, h = out_wh
+    cx = int(rng.uniform(0.25, 0.75) * w)
+    cy = int(rng.uniform(0.25, 0.75) * h)
+    bgr = np.full((h, w, 3), PAD_BGR[0], np.uint8)
+    xyz = np.zeros((h, w, 3), np.float32)
+    all_boxes = []
+    cells = [(0, 0, cx, cy), (cx, 0, w, cy), (0, cy, cx, h), (cx, cy, w, h)]
+    for (sb, sx, boxes), (x0, y0, x1, y1) in zip(samples, cells):
+        cw, ch = x1 - x0, y1 - y0
+        if cw < 1 or ch < 1:
+            continue
+        s, (dx, dy) = letterbox_params((sb.shape[1], sb.shape[0]), (cw, ch))
+        qb, qx, qboxes = affine(sb, sx, boxes, s, (dx, dy), (cw, ch))
+        bgr[y0:y1, x0:x1] = qb
+        xyz[y0:y1, x0:x1] = qx
+        qboxes = qboxes.copy()
+        qboxes[:, [1, 3]] += x0
+        qboxes[:, [2, 4]] += y0
+        all_boxes.append(qboxes)
+    return bgr, xyz, np.concatenate(all_boxes) if all_boxes else np.zeros((0, 5))
