@@ -66,7 +66,7 @@ def _main(
         warnings.showwarning = _show_warning
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001 - warnings' API
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Library warnings as one line, like errors (``--debug`` keeps Python's form with the source line)."""
     typer.echo(f"fusion: warning: {message}", err=True)
 
@@ -166,7 +166,8 @@ def build_dataset(
 ) -> None:
     """Build the RGBXYZ dataset: accumulate, project and up-sample the LiDAR for every camera frame, label, split."""
     from fusion_data.config import dump_yaml, load_model, validate
-    from fusion_data.dataset.build import SKIP_REASONS, build_dataset as build
+    from fusion_data.dataset.build import SKIP_REASONS
+    from fusion_data.dataset.build import build_dataset as build
     from fusion_data.dataset.config import BuildConfig
     from fusion_data.dataset.manifest import Entry, read_manifest
     from fusion_data.errors import InputError
@@ -219,7 +220,8 @@ def inspect(
     preview: Path | None = typer.Option(None, "--preview", help="Write a mosaic of samples (RGB, XYZ, boxes)."),
 ) -> None:
     """Counts per subset and split, boxes, LiDAR coverage; optionally a preview mosaic."""
-    from fusion_data.dataset.inspect import inspect_dataset, preview as make_preview
+    from fusion_data.dataset.inspect import inspect_dataset
+    from fusion_data.dataset.inspect import preview as make_preview
     from fusion_data.dataset.reader import Dataset
 
     ds = Dataset(dataset)
@@ -265,10 +267,10 @@ def train(
     show_config: bool = typer.Option(False, "--show-config", help="Print the resolved configs and exit."),
 ) -> None:
     """Train Gaussian YOLOv3 on the dataset's train split, validating mAP-50 on val every epoch."""
+    from fusion_train.config import ModelConfig, TrainConfig
+
     from fusion_data.config import dump_yaml, load_model, resolve_preset, validate
     from fusion_data.errors import ConfigError
-
-    from fusion_train.config import ModelConfig, TrainConfig
 
     if resume is not None:
         given = [name for name, v in (("--model", model != "full"), ("--config", config != "default"),
@@ -295,6 +297,8 @@ def train(
     summary = run(dataset, modality, model_cfg, cfg, run_dir, device=device, weights=weights,
                   resume=resume is not None, anchors=anchors, progress=_settings.progress, say=_say,
                   tensorboard=tensorboard, epochs=epochs if resume is not None else None)
+    if summary.rank != 0:
+        return
     best = "no validation" if summary.best_map50 is None else f"best val mAP-50 {summary.best_map50:.4f}"
     _say(f"wrote {summary.best} and {summary.last}: {summary.epochs} epochs in {summary.seconds:.1f} s "
          f"({summary.images_per_s:.1f} img/s), {best}")
@@ -415,6 +419,100 @@ def bench_build(
             agree = label_agreement(recordings[0], the_rig, cfg, the_rig.topics.target_pose, folder=Path(tmp))
             typer.echo(f"automatic labels of {recordings[0].name}: mean IoU {agree.mean_iou:.3f} with the ground "
                        f"truth over {agree.boxes} boxes of 10 px or more ({agree.missed} missed)")
+
+
+def _threads(n: int) -> None:
+    """Torch intra-op threads for a benchmark (before any work)."""
+    import torch
+
+    torch.set_num_threads(n)
+
+
+@bench.command("model")
+def bench_model(
+    model: str = typer.Option("full", "--model", help="Model preset or YAML."),
+    imgsz: str = typer.Option("512", "--imgsz", help="Input size: N or WxH."),
+    modalities: str = typer.Option("fused,rgb,xyz", "--modalities", help="Comma separated."),
+    repeats: int = typer.Option(5, "--repeats", min=1, help="Timed forward passes (medians are reported)."),
+    threads: int = typer.Option(2, "--threads", min=1, help="Torch threads."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """Forward latency per modality, fp32 and bf16 autocast, next to the paper's 322.58 ms on a Xavier NX."""
+    import dataclasses
+    import json
+
+    from fusion_data.config import load_model, resolve_preset
+    from fusion_train.benchmark import format_latency_table, model_latency
+    from fusion_train.config import ModelConfig
+    from fusion_train.trainer import resolve_device
+
+    _threads(threads)
+    cfg = load_model(ModelConfig, resolve_preset("model", model))
+    rows = model_latency(cfg, _imgsz(imgsz), tuple(modalities.split(",")), repeats=repeats,
+                         device=resolve_device(device))
+    if as_json:
+        typer.echo(json.dumps({"meta": {"threads": threads, "repeats": repeats, "device": device},
+                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        return
+    typer.echo(f"batch-1 forward, {cfg.name} model, {device}, {threads} threads; median of {repeats} after 3 warm-ups")
+    typer.echo(format_latency_table(rows))
+
+
+@bench.command("train")
+def bench_train(
+    dataset: Path | None = typer.Argument(None, help="Dataset for the loader rate; default: a synthetic one."),
+    models: str = typer.Option("nano,full", "--models", help="Model presets, comma separated."),
+    imgsz: str = typer.Option("512", "--imgsz", help="Input size: N or WxH."),
+    batch: int = typer.Option(4, "--batch", min=1, help="Images per step."),
+    steps: int = typer.Option(3, "--steps", min=1, help="Timed optimizer steps (medians are reported)."),
+    workers: str = typer.Option("0,1", "--workers", help="Loader processes to time, comma separated."),
+    threads: int = typer.Option(2, "--threads", min=1, help="Torch threads."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision for the training steps."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """Training images/s per model on random inputs, and the data loader's images/s on a dataset."""
+    import dataclasses
+    import json
+    import tempfile
+
+    from fusion_data.config import load_model, resolve_preset
+    from fusion_data.errors import InputError
+    from fusion_train.benchmark import format_throughput_table, loader_throughput, train_throughput
+    from fusion_train.config import ModelConfig
+    from fusion_train.trainer import resolve_device
+
+    _threads(threads)
+    size = _imgsz(imgsz)
+    dev = resolve_device(device)
+    try:
+        counts = [int(w) for w in workers.split(",")]
+    except ValueError:
+        raise InputError(f"--workers {workers!r}: give worker counts such as 0,2") from None
+    rows = [train_throughput(load_model(ModelConfig, resolve_preset("model", m)), size, batch, steps, device=dev,
+                             amp=amp) for m in models.split(",")]
+    with tempfile.TemporaryDirectory() as tmp:
+        if dataset is None:
+            from fusion_data.dataset.benchmark import synth_recordings
+            from fusion_data.dataset.build import build_dataset
+            from fusion_data.dataset.config import BuildConfig
+            from fusion_data.dataset.manifest import Entry
+            from fusion_data.rig import load_rig
+
+            _say("writing a synthetic 4 s recording and its dataset for the loader ...")
+            rec = synth_recordings(Path(tmp), 1, 4.0)[0]
+            dataset = Path(tmp) / "ds"
+            build_dataset([Entry([rec], "GL", "train", name="flight")], load_rig("bit-mid40-zed2"), BuildConfig(k=10),
+                          dataset)
+        rows += [loader_throughput(dataset, size, batch, w) for w in counts]
+    if as_json:
+        typer.echo(json.dumps({"meta": {"threads": threads, "steps": steps, "device": device, "amp": amp},
+                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        return
+    typer.echo(f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
+               f"median of {steps}; loader: augmented training batches from {dataset.name if dataset else '-'}")
+    typer.echo(format_throughput_table(rows))
 
 
 def main() -> None:

@@ -42,3 +42,19 @@ class RecordingFactory:
 def recording(tmp_path_factory: pytest.TempPathFactory) -> RecordingFactory:
     """``recording(format="mcap", scenario="LL", ...)`` -> SynthSummary of a 1.5 s recording (cached)."""
     return RecordingFactory(tmp_path_factory.mktemp("recordings"))
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory: pytest.TempPathFactory, recording: RecordingFactory) -> Path:
+    """A dataset of two synthetic flights: GL (3 s) as train, LL (1.5 s) as val; truth labels, k = 10."""
+    from fusion_data.dataset.build import build_dataset
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.dataset.manifest import Entry
+    from fusion_data.rig import load_rig
+
+    gl = recording(duration_s=3.0, seed=1)
+    ll = recording(scenario="LL", seed=2)
+    out = tmp_path_factory.mktemp("datasets") / "small"
+    build_dataset([Entry([gl.path], "GL", "train", name="gl"), Entry([ll.path], "LL", "val", name="ll")],
+                  load_rig("bit-mid40-zed2"), BuildConfig(k=10), out)
+    return out

@@ -16,36 +16,52 @@ def _shape_iou(wh: np.ndarray, centroids: np.ndarray) -> np.ndarray:
     return inter / (wh.prod(-1)[:, None] + centroids.prod(-1)[None] - inter)
 
 
-def kmeans_anchors(wh: np.ndarray, k: int = 9, seed: int = 0, iterations: int = 300) -> np.ndarray:
-    """``k`` anchors (w, h) minimising the mean ``1 - IoU`` of boxes to their nearest anchor, smallest first.
+def kmeans_anchors(wh: np.ndarray, k: int = 9, seed: int = 0, iterations: int = 300,
+                   restarts: int = 5) -> np.ndarray:
+    """``k`` anchors (w, h) maximising the mean IoU of boxes with their nearest anchor, smallest first.
 
-    k-means++ seeding on the IoU distance, then Lloyd iterations with the
-    median of each cluster (robust to outlying box sizes) until no box changes
-    cluster.
+    k-means++ seeding (probability proportional to the squared distance
+    ``(1 - IoU)^2``), then Lloyd iterations with the median of each cluster
+    (robust to outlying box sizes) until no box changes cluster; the best of
+    ``restarts`` seeded runs by mean best IoU.
 
     Raises:
         InputError: fewer than ``k`` distinct box sizes.
     """
     wh = np.asarray(wh, np.float64).reshape(-1, 2)
     wh = wh[(wh > 0).all(1)]
-    if len(np.unique(wh, axis=0)) < k:
-        raise InputError(f"--anchors auto: {len(np.unique(wh, axis=0))} distinct box sizes in the training "
-                         f"labels, at least {k} needed")
+    distinct = len(np.unique(wh, axis=0))
+    if distinct < k:
+        raise InputError(f"--anchors auto: {distinct} distinct box sizes in the training labels, at least {k} "
+                         f"needed")
     rng = np.random.default_rng(seed)
+    runs = [_lloyd(wh, _seed_centroids(wh, k, rng), iterations) for _ in range(restarts)]
+    best = max(runs, key=lambda c: mean_best_iou(wh, c))
+    return best[np.argsort(best.prod(1))]
+
+
+def _seed_centroids(wh: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
     centroids = wh[[rng.integers(len(wh))]]
     while len(centroids) < k:
-        d = 1 - _shape_iou(wh, centroids).max(1)
-        centroids = np.vstack([centroids, wh[rng.choice(len(wh), p=d / d.sum())]])
+        d2 = (1 - _shape_iou(wh, centroids).max(1)) ** 2
+        total = d2.sum()
+        pick = rng.choice(len(wh), p=d2 / total) if total > 0 else rng.integers(len(wh))
+        centroids = np.vstack([centroids, wh[pick]])
+    return centroids
+
+
+def _lloyd(wh: np.ndarray, centroids: np.ndarray, iterations: int) -> np.ndarray:
+    centroids = centroids.copy()
     assign = np.full(len(wh), -1)
     for _ in range(iterations):
         new = _shape_iou(wh, centroids).argmax(1)
         if (new == assign).all():
             break
         assign = new
-        for c in range(k):
+        for c in range(len(centroids)):
             if (assign == c).any():
                 centroids[c] = np.median(wh[assign == c], 0)
-    return centroids[np.argsort(centroids.prod(1))]
+    return centroids
 
 
 def mean_best_iou(wh: np.ndarray, anchors: np.ndarray) -> float:

@@ -1,9 +1,14 @@
 """Augmentations that keep the RGB image and the XYZ image of a sample consistent (numpy / OpenCV only).
 
-A sample here is a BGR uint8 image, an XYZ float32 image in metres (0 where
-there is no LiDAR data) of the same size, and boxes as an (N, 5) array
+A sample here is a BGR uint8 image, an XYZ image of the same size, and boxes
+as an (N, 5) array
 ``class, x0, y0, x1, y1`` in pixel-edge coordinates (the left edge of the
-image is x = 0, the right edge x = width).
+image is x = 0, the right edge x = width). The XYZ image is either float32
+metres (0 where there is no LiDAR data) or, as the training loader keeps it,
+the dataset's uint16 PNG encoding (``v = round(c / 0.01) + 32768``, 0 for no
+data, OpenCV's Z, Y, X channel order): every operation here is exact on the
+encoding, and decoding once after the warp costs a fraction of decoding the
+full-size image.
 
 - ``hflip``: mirrors the scene. The image columns reverse and, because the
   LiDAR y axis points left, the y coordinate of every XYZ pixel changes sign
@@ -37,7 +42,11 @@ def hflip(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarr
     """Mirror the scene left-right: columns reversed, LiDAR y negated, boxes mirrored."""
     width = bgr.shape[1]
     xyz = xyz[:, ::-1].copy()
-    xyz[..., 1] *= -1.0
+    if xyz.dtype == np.uint16:
+        # -y is 65536 - v in the encoding: uint16 negation, which also keeps 0 (no data) at 0
+        np.negative(xyz[..., 1], out=xyz[..., 1])
+    else:
+        xyz[..., 1] *= -1.0
     boxes = boxes.copy()
     boxes[:, [1, 3]] = width - boxes[:, [3, 1]]
     return bgr[:, ::-1].copy(), xyz, boxes
@@ -119,7 +128,7 @@ def mosaic(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], out_wh: tup
     cx = int(rng.uniform(0.25, 0.75) * w)
     cy = int(rng.uniform(0.25, 0.75) * h)
     bgr = np.full((h, w, 3), PAD_BGR[0], np.uint8)
-    xyz = np.zeros((h, w, 3), np.float32)
+    xyz = np.zeros((h, w, 3), samples[0][1].dtype)
     all_boxes = []
     cells = [(0, 0, cx, cy), (cx, 0, w, cy), (0, cy, cx, h), (cx, cy, w, h)]
     for (sb, sx, boxes), (x0, y0, x1, y1) in zip(samples, cells):

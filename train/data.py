@@ -27,12 +27,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
-from torch.utils.data import Sampler
-
-from fusion_data.dataset.reader import Dataset, SampleRow
-from fusion_data.errors import InputError
 from fusion_train import augment
 from fusion_train.config import MODALITY_CHANNELS, AugmentConfig
+from torch.utils.data import Sampler
+
+from fusion_data.dataset.format import decode_xyz
+from fusion_data.dataset.reader import Dataset, SampleRow
+from fusion_data.errors import InputError
 
 #: Training samples read to estimate the XYZ scales.
 XYZ_SCALE_SAMPLES = 64
@@ -79,21 +80,22 @@ def estimate_xyz_scale(ds: Dataset, rows: Sequence[SampleRow], n: int = XYZ_SCAL
 
 def to_input(bgr: np.ndarray, xyz: np.ndarray, modality: str, norm: Normalization) -> np.ndarray:
     """BGR uint8 + XYZ metres (H, W, 3 each) -> normalised (C, H, W) float32 for the modality."""
-    parts = []
-    if modality in ("fused", "rgb"):
-        parts.append(bgr[..., ::-1].astype(np.float32) * (1.0 / norm.rgb_scale))
-    if modality in ("fused", "xyz"):
-        parts.append(xyz.astype(np.float32) / np.asarray(norm.xyz_scale, np.float32))
-    return np.ascontiguousarray(np.concatenate(parts, -1).transpose(2, 0, 1))
+    channels = MODALITY_CHANNELS[modality]
+    out = np.empty((len(channels), *bgr.shape[:2]), np.float32)
+    for i, c in enumerate(channels):  # one pass per channel, straight into the (C, H, W) layout
+        if c in "RGB":
+            np.multiply(bgr[..., "BGR".index(c)], np.float32(1.0 / norm.rgb_scale), out=out[i], dtype=np.float32)
+        else:
+            np.multiply(xyz[..., "XYZ".index(c)], np.float32(1.0 / norm.xyz_scale["XYZ".index(c)]), out=out[i])
+    return out
 
 
 def load_raw(ds: Dataset, row: SampleRow) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A sample as BGR uint8, XYZ float32 (0 where invalid) and boxes (N, 5) in edge coordinates."""
-    s = ds.load(row)
-    xyz = np.where(s.valid[..., None], s.xyz, 0.0).astype(np.float32)
-    boxes = np.array([[b.cls, b.x0 + 0.5, b.y0 + 0.5, b.x1 + 0.5, b.y1 + 0.5] for b in s.boxes],
+    """A sample as BGR uint8, its XYZ PNG as stored (uint16, encoded) and boxes (N, 5) in edge coordinates."""
+    bgr, png = ds.read_images(row)
+    boxes = np.array([[b.cls, b.x0 + 0.5, b.y0 + 0.5, b.x1 + 0.5, b.y1 + 0.5] for b in ds.boxes(row)],
                      np.float64).reshape(-1, 5)
-    return s.bgr, xyz, boxes
+    return bgr, png, boxes
 
 
 @dataclass(frozen=True)
@@ -147,20 +149,23 @@ class DetectionDataset(torch.utils.data.Dataset):
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         cfg = self.augment
         if cfg is None:
-            bgr, xyz, boxes = load_raw(self.ds, self.rows[index])
+            bgr, png, boxes = load_raw(self.ds, self.rows[index])
             lb = self.letterbox(index)
-            bgr, xyz, boxes = augment.affine(bgr, xyz, boxes, lb.scale, lb.shift, self.imgsz)
+            bgr, png, boxes = augment.affine(bgr, png, boxes, lb.scale, lb.shift, self.imgsz)
         else:
             rng = np.random.default_rng([self.seed, epoch, index])
             if cfg.mosaic and rng.random() < cfg.mosaic:
                 others = rng.integers(0, len(self.rows), 3)
-                parts = [self._augmented_raw(int(i), rng, cfg) for i in (index, *others)]
-                bgr, xyz, boxes = augment.mosaic(parts, self.imgsz, rng)
+                parts = [self._flipped_raw(int(i), rng, cfg) for i in (index, *others)]
+                bgr, png, boxes = augment.mosaic(parts, self.imgsz, rng)
             else:
-                bgr, xyz, boxes = self._augmented_raw(index, rng, cfg)
+                bgr, png, boxes = self._flipped_raw(index, rng, cfg)
                 scale, shift = augment.random_affine((bgr.shape[1], bgr.shape[0]), self.imgsz, rng, cfg.scale,
                                                      cfg.translate)
-                bgr, xyz, boxes = augment.affine(bgr, xyz, boxes, scale, shift, self.imgsz)
+                bgr, png, boxes = augment.affine(bgr, png, boxes, scale, shift, self.imgsz)
+            if self.modality != "xyz":  # after the warp: the jitter costs the input's size, not the image's
+                bgr = augment.hsv(bgr, rng, cfg.hue, cfg.saturation, cfg.exposure)
+        xyz, _ = decode_xyz(png)
         x = torch.from_numpy(to_input(bgr, xyz, self.modality, self.norm))
         t = np.zeros((len(boxes), 5), np.float32)
         if len(boxes):
@@ -171,14 +176,12 @@ class DetectionDataset(torch.utils.data.Dataset):
             t[:, 4] = boxes[:, 4] - boxes[:, 2]
         return x, torch.from_numpy(t), index
 
-    def _augmented_raw(self, index: int, rng: np.random.Generator,
-                       cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        bgr, xyz, boxes = load_raw(self.ds, self.rows[index])
-        if self.modality != "xyz":
-            bgr = augment.hsv(bgr, rng, cfg.hue, cfg.saturation, cfg.exposure)
+    def _flipped_raw(self, index: int, rng: np.random.Generator,
+                     cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        bgr, png, boxes = load_raw(self.ds, self.rows[index])
         if cfg.hflip and rng.random() < cfg.hflip:
-            bgr, xyz, boxes = augment.hflip(bgr, xyz, boxes)
-        return bgr, xyz, boxes
+            bgr, png, boxes = augment.hflip(bgr, png, boxes)
+        return bgr, png, boxes
 
 
 def collate(batch: list[tuple[torch.Tensor, torch.Tensor, int]]) -> tuple[torch.Tensor, torch.Tensor, list[int]]:

@@ -16,7 +16,6 @@ class in plain torch (no torchvision).
 from __future__ import annotations
 
 import torch
-
 from fusion_train.model import BOX_VALUES, MASKS
 
 #: Columns of a detection row (``postprocess``).

@@ -47,7 +47,6 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-
 from fusion_train.config import LossConfig
 from fusion_train.decode import box_iou, split_head
 from fusion_train.model import MASKS
@@ -62,11 +61,11 @@ class _SigmoidPassThrough(torch.autograd.Function):
     """Sigmoid forward, identity backward: the reference's update of a sigmoid output."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:  # noqa: ANN001 - autograd's API
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
         return x.sigmoid()
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         return grad
 
 
@@ -74,12 +73,12 @@ class _ScaleGrad(torch.autograd.Function):
     """Identity forward, gradient times ``k`` backward (the port's normalisers)."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor, k: float) -> torch.Tensor:  # noqa: ANN001
+    def forward(ctx, x: torch.Tensor, k: float) -> torch.Tensor:
         ctx.k = k
         return x.view_as(x)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         return grad * ctx.k, None
 
 

@@ -43,14 +43,13 @@ def match_class(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray],
         detections: per image, (N, 5) ``x0, y0, x1, y1, score``.
         truths: per image, (M, 4) corner boxes.
     """
-    scores, flags, image_of, best_of = [], [], [], []
+    scores, best_of = [], []
     n_truth = 0
-    for i, (det, gt) in enumerate(zip(detections, truths)):
+    for det, gt in zip(detections, truths):
         n_truth += len(gt)
         if not len(det):
             continue
         scores.append(det[:, 4])
-        image_of.append(np.full(len(det), i))
         if len(gt):
             iou = iou_matrix(det[:, :4], gt)
             best = iou.argmax(1)

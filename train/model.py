@@ -11,10 +11,9 @@ holds no training logic.
 from __future__ import annotations
 
 import torch
-from torch import nn
-
 from fusion_train.config import MODALITY_CHANNELS, ModelConfig
 from fusion_train.darknet import ConvBN, Darknet53, scale_width
+from torch import nn
 
 #: Values per anchor besides the classes: four (mu, sigma) pairs and the objectness.
 BOX_VALUES = 9

@@ -13,7 +13,6 @@ from collections.abc import Iterator
 
 import numpy as np
 import torch
-
 from fusion_train.data import DetectionDataset
 from fusion_train.decode import decode, postprocess
 from fusion_train.model import GaussianYOLOv3

@@ -35,10 +35,6 @@ import numpy as np
 import torch
 import torch.distributed as dist
 import yaml
-from torch import nn
-
-from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import ConfigError, InputError, StateError
 from fusion_train.anchors import kmeans_anchors, mean_best_iou
 from fusion_train.augment import letterbox_params
 from fusion_train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -49,6 +45,10 @@ from fusion_train.metrics import mean_ap
 from fusion_train.model import GaussianYOLOv3, build_model, count_parameters
 from fusion_train.predict import autocast, predict
 from fusion_train.weights import is_darknet_file, load_darknet_weights, load_shared_weights
+from torch import nn
+
+from fusion_data.dataset.reader import Dataset
+from fusion_data.errors import ConfigError, InputError, StateError
 
 LOG_COLUMNS = ("epoch", "iteration", "lr", "loss", "box", "obj", "cls", "val_map50", "images_per_s", "seconds")
 
@@ -66,6 +66,7 @@ class TrainSummary:
     images_per_s: float
     parameters: int
     notes: list[str] = field(default_factory=list)
+    rank: int = 0
 
 
 class Schedule:
@@ -379,9 +380,15 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
                                     f"cls {values['cls']:.3f}) lr {lr:.2e} {rate:.1f} img/s")
         if bar is not None:
             bar.close()
+        n_total = n_epoch
+        if dinfo.world > 1:  # the logged losses average over every process's images
+            packed = torch.tensor([*sums.values(), n_epoch], dtype=torch.float64, device=dev)
+            dist.all_reduce(packed)
+            sums = dict(zip(sums, packed[:-1].tolist()))
+            n_total = int(packed[-1])
         seconds = time.perf_counter() - t_epoch
-        images_seen += n_epoch * dinfo.world
-        rate = n_epoch * dinfo.world / max(seconds, 1e-9)
+        images_seen += n_total
+        rate = n_total / max(seconds, 1e-9)
         val = None
         last_epoch = epoch + 1 == cfg.epochs
         if dinfo.main and val_rows and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
@@ -391,7 +398,7 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
             if improved:
                 best = val
             row = {"epoch": epoch + 1, "iteration": iteration, "lr": f"{schedule(iteration - 1):.6g}",
-                   **{k: f"{v / max(n_epoch, 1):.6g}" for k, v in sums.items()},
+                   **{k: f"{v / max(n_total, 1):.6g}" for k, v in sums.items()},
                    "val_map50": "" if val is None else f"{val:.6f}", "images_per_s": f"{rate:.2f}",
                    "seconds": f"{seconds:.2f}"}
             history.append(row)
@@ -422,8 +429,9 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
         writer.close()
     if dinfo.world > 1:
         dist.barrier()
+        dist.destroy_process_group()
     return TrainSummary(out, cfg.epochs, best, out / "last.pt", out / "best.pt", total,
-                        images_seen / max(total, 1e-9), n_params, notes)
+                        images_seen / max(total, 1e-9), n_params, notes, dinfo.rank)
 
 
 def validate(model: GaussianYOLOv3, ds: Dataset, rows: list, modality: str, norm: Normalization, cfg: TrainConfig,

@@ -27,12 +27,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
-
-from fusion_data.errors import InputError
 from fusion_train.config import MODALITY_CHANNELS
 from fusion_train.darknet import ConvBN
 from fusion_train.model import GaussianYOLOv3
+from torch import nn
+
+from fusion_data.errors import InputError
 
 FIRST_CONV = "backbone.stem.conv.weight"
 
@@ -98,16 +98,15 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
             raise InputError(f"{path}: layer {i} ({file_in}->{out_c}, {kh}x{kw}) needs {need} values, "
                              f"{len(values) - pos} left: the file is of another architecture, width or class "
                              f"count, or truncated")
-        take = lambda n: torch.from_numpy(values[pos:pos + n].copy())  # noqa: E731
         with torch.no_grad():
             if bn is not None:
                 for target in (bn.bias, bn.weight, bn.running_mean, bn.running_var):
-                    target.copy_(take(out_c))
+                    target.copy_(_take(values, pos, out_c))
                     pos += out_c
             else:
-                conv.bias.copy_(take(out_c))
+                conv.bias.copy_(_take(values, pos, out_c))
                 pos += out_c
-            kernel = take(out_c * file_in * kh * kw).view(out_c, file_in, kh, kw)
+            kernel = _take(values, pos, out_c * file_in * kh * kw).view(out_c, file_in, kh, kw)
             pos += kernel.numel()
             conv.weight.copy_(adapt_first_conv(kernel, "rgb", modality) if i == 0 else kernel)
         filled += 1
@@ -117,18 +116,26 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
     return filled
 
 
+def _take(values: np.ndarray, pos: int, n: int) -> torch.Tensor:
+    return torch.from_numpy(values[pos:pos + n].copy())
+
+
 def load_shared_weights(model: GaussianYOLOv3, state: dict[str, torch.Tensor], src: str,
                         dst: str) -> tuple[int, list[str]]:
-    """Copy the layers of a checkpoint's ``state_dict`` (modality ``src``) that fit the model (``dst``).
+    """Copy the layers of a checkpoint's ``state_dict`` (modality ``src``) into the model (``dst``).
 
-    Returns the number of tensors copied and the names left at their
-    initialisation (e.g. output layers of another class count).
+    Every tensor of the same name and shape is copied; the first convolution is
+    adapted by the module's rule; the output layers (``head*.out``) of another
+    class count are left at their initialisation. Returns the number of
+    tensors copied and the names left at their initialisation.
 
     Raises:
-        InputError: nothing fits (another model size).
+        InputError: a convolution of the checkpoint has another shape than the
+            model's (a checkpoint of another width), or the checkpoint lacks
+            some of the model's convolutions (of another depth).
     """
     own = model.state_dict()
-    copied, skipped = 0, []
+    copied, skipped, misfit = 0, [], []
     for name, tensor in own.items():
         value = state.get(name)
         if name == FIRST_CONV and value is not None:
@@ -136,10 +143,19 @@ def load_shared_weights(model: GaussianYOLOv3, state: dict[str, torch.Tensor], s
         if value is not None and value.shape == tensor.shape:
             own[name] = value.to(tensor.dtype)
             copied += 1
-        else:
-            skipped.append(name)
-    if copied == 0:
-        raise InputError("the checkpoint has no layer of this model's shapes (another model size?)")
+            continue
+        skipped.append(name)
+        if not name.split(".")[0].startswith("head") or ".out." not in name:
+            misfit.append(name)
+    if misfit:
+        first = misfit[0]
+        have = tuple(state[first].shape) if first in state else "none"
+        raise InputError(f"the checkpoint does not fit this model: {len(misfit)} tensors differ, e.g. {first} "
+                         f"{have} vs {tuple(own[first].shape)} (a checkpoint of another model size?)")
+    unused = [n for n in state if n not in own]
+    if unused:
+        raise InputError(f"the checkpoint has {len(unused)} tensors this model lacks, e.g. {unused[0]} "
+                         f"(a checkpoint of a deeper model?)")
     model.load_state_dict(own)
     return copied, skipped
 

@@ -112,11 +112,16 @@ class Dataset:
             raise InputError("; ".join(problems))
         return boxes
 
-    def load(self, row: SampleRow) -> Sample:
-        """Images and boxes of one sample."""
+    def read_images(self, row: SampleRow) -> tuple[np.ndarray, np.ndarray]:
+        """The sample's BGR image and its XYZ PNG as stored (uint16, OpenCV's Z, Y, X channel order)."""
         bgr = cv2.imread(str(self.root / row.rgb), cv2.IMREAD_COLOR)
         png = cv2.imread(str(self.root / row.xyz), cv2.IMREAD_UNCHANGED)
-        if bgr is None or png is None or png.dtype != np.uint16:
+        if bgr is None or png is None or png.dtype != np.uint16 or png.ndim != 3:
             raise InputError(f"{self.root}: sample {row.id}: image files missing or not readable")
+        return bgr, png
+
+    def load(self, row: SampleRow) -> Sample:
+        """Images and boxes of one sample."""
+        bgr, png = self.read_images(row)
         xyz, valid = decode_xyz(png)
         return Sample(row, bgr, xyz, valid, self.boxes(row))
