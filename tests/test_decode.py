@@ -199,9 +199,6 @@ def test_postprocess_same_class_suppressed_other_class_kept() -> None:
     assert det[:, 4].tolist() == pytest.approx([0.9, 0.8])
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: postprocess separates classes by an offset of cls * (max |coordinate| "
-                   "+ 1), too small when boxes have negative corners, so boxes of different classes can suppress "
-                   "each other")
 def test_postprocess_classes_kept_apart_with_negative_corners() -> None:
     # class 0 at the far corner, class 1 partly outside the image at the origin; they do not overlap at all
     rows = torch.tensor([[det_row(90, 90, 100, 100, [0.9, 0.0]), det_row(-9, -9, 1, 1, [0.0, 0.8])]])

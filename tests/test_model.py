@@ -181,8 +181,6 @@ def test_count_flops_strided_grouped_conv() -> None:
     assert count_flops(conv, 10, 12) == 2 * 8 * 5 * 6 * 18
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: count_flops runs the forward pass in the model's current mode; in "
-                   "training mode the zero input updates the BatchNorm running statistics")
 def test_count_flops_leaves_the_model_unchanged() -> None:
     model = build_model(_nano(), "rgb", 1)  # freshly built: training mode
     state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -191,8 +189,6 @@ def test_count_flops_leaves_the_model_unchanged() -> None:
     assert all(torch.equal(state[k], v) for k, v in model.state_dict().items())
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: count_flops in training mode fails at the smallest input (32x32: the "
-                   "stride-32 BatchNorm sees one value per channel)", raises=ValueError)
 def test_count_flops_smallest_input_in_training_mode() -> None:
     model = build_model(_nano(), "rgb", 1)
     assert count_flops(model, 32, 32) == expected_flops(NANO, 3, 1, 32, 32)

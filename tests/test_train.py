@@ -13,14 +13,14 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import InputError, StateError
 from fusion_train.checkpoint import load_checkpoint
 from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
 from fusion_train.data import Normalization
 from fusion_train.model import build_model
 from fusion_train.trainer import train, validate
+
+from fusion_data.dataset.reader import Dataset
+from fusion_data.errors import InputError, StateError
 
 NANO = ModelConfig(name="nano", width=0.125, depth=0.1)
 NO_AUGMENT = AugmentConfig(hflip=0, scale=0, translate=0, hue=0, saturation=1, exposure=1)
@@ -37,7 +37,7 @@ def _log(run: Path) -> list[dict]:
 
 
 def _cli(*args: str, env: dict | None = None, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fusion_cli.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "fusion_cli.cli", *args], capture_output=True, text=True, check=False,
                           env={**os.environ, **(env or {})}, **kw)
 
 
@@ -146,12 +146,12 @@ def test_ddp_two_cpu_processes_and_one(small_dataset: Path, tmp_path: Path) -> N
             "--imgsz", "96x64", "--batch", "8", "--epochs", "2", "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     ddp = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", *args, "-o",
-                          str(tmp_path / "ddp")], capture_output=True, text=True, env=env, timeout=300)
+                          str(tmp_path / "ddp")], capture_output=True, text=True, env=env, timeout=300, check=False)
     assert ddp.returncode == 0, ddp.stderr[-2000:]
     assert "cpu x2" in ddp.stdout
     assert ddp.stdout.count("wrote ") == 1, "only rank 0 reports"
     one = subprocess.run([sys.executable, *args, "-o", str(tmp_path / "one")], capture_output=True, text=True,
-                         env=env, timeout=300)
+                         env=env, timeout=300, check=False)
     assert one.returncode == 0, one.stderr[-2000:]
     n_train = len(Dataset(small_dataset).select(split="train"))
     # 2 processes x 4 images per step, 1 process x 8: the same number of optimizer steps per epoch
@@ -194,18 +194,16 @@ def test_an_existing_run_is_not_overwritten(small_dataset: Path, tmp_path: Path)
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--imgsz", "100"], "multiples of 32"),
-    (["--imgsz", "big"], "expected N or WxH"),
+    (["--model", "nano", "--imgsz", "100"], "multiples of 32"),
+    (["--model", "nano", "--imgsz", "big"], "expected N or WxH"),
     (["--model", "tiny"], "no model preset"),
-    (["--device", "cuda:7"], "cuda"),
-    (["--weights", "nothing.weights"], "no such weights file"),
+    (["--model", "nano", "--config", "fast"], "no train preset"),
+    (["--model", "nano", "--device", "cuda:7"], "cuda"),
+    (["--model", "nano", "--weights", "nothing.weights"], "no such weights file"),
 ])
 def test_cli_bad_options_are_one_line_errors(small_dataset: Path, tmp_path: Path, args: list[str],
                                              message: str) -> None:
-    r = _cli("train", str(small_dataset), "--model", "nano", "--config", "cpu", "-o", str(tmp_path / "r"), *args,
-             cwd=tmp_path)
-    if "--model" in args and args[args.index("--model") + 1] == "tiny":
-        r = _cli("train", str(small_dataset), "-o", str(tmp_path / "r"), *args, cwd=tmp_path)
+    r = _cli("train", str(small_dataset), "-o", str(tmp_path / "r"), *args, cwd=tmp_path)
     assert r.returncode == 2, r.stdout + r.stderr
     assert message in r.stderr and r.stderr.count("\n") == 1
     assert not (tmp_path / "r" / "last.pt").exists()

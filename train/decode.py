@@ -102,8 +102,9 @@ def postprocess(decoded: torch.Tensor, conf: float = 0.005, iou: float = 0.45, m
             idx, cls, s = idx[top], cls[top], s[top]
         r = rows[idx]
         corners = torch.cat([r[:, :2] - r[:, 2:4] / 2, r[:, :2] + r[:, 2:4] / 2], 1)
-        # one NMS over all classes, classes kept apart by an offset larger than any image
-        offset = cls[:, None].to(corners.dtype) * (corners.abs().max() + 1 if len(corners) else 0)
+        # one NMS over all classes, classes kept apart by offsets larger than the span of all boxes
+        span = corners.max() - corners.min() + 1 if len(corners) else corners.new_zeros(())
+        offset = cls[:, None].to(corners.dtype) * span
         keep = nms(corners + offset, s, iou)[:max_det]
         out.append(torch.cat([corners[keep], s[keep, None], cls[keep, None].to(corners.dtype), r[keep, 4:8]], 1))
     return out

@@ -118,11 +118,14 @@ def count_flops(model: nn.Module, height: int, width: int) -> int:
         macs += output.numel() // output.shape[0] * k
 
     handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    was_training = model.training
+    model.eval()  # no batch-norm statistics touched, any input size allowed
     try:
         p = next(model.parameters())
         with torch.no_grad():
             model(torch.zeros(1, model.in_channels, height, width, dtype=p.dtype, device=p.device))
     finally:
+        model.train(was_training)
         for h in handles:
             h.remove()
     return 2 * macs

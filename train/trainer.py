@@ -225,6 +225,8 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
             resumed run's dataset differs.
     """
     out = Path(out)
+    if weights is not None and not Path(weights).is_file():
+        raise InputError(f"{weights}: no such weights file")
     dinfo, dev = _init_distributed(resolve_device(device))
     notes: list[str] = []
     ckpt = None
@@ -448,8 +450,6 @@ def validate(model: GaussianYOLOv3, ds: Dataset, rows: list, modality: str, norm
 
 def _load_initial(model: GaussianYOLOv3, path: Path, modality: str) -> str:
     """Initial weights from a darknet file or a checkpoint; a line saying what was loaded."""
-    if not path.is_file():
-        raise InputError(f"{path}: no such weights file")
     if is_darknet_file(path):
         n = load_darknet_weights(model, path, modality)
         return f"weights: {n} darknet layers from {path}"
