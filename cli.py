@@ -472,7 +472,8 @@ def bench_train(
     amp: bool = typer.Option(False, "--amp", help="Mixed precision for the training steps."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
-    """Training images/s per model on random inputs, and the data loader's images/s on a dataset."""
+    """Training images/s per model on random inputs, and the data loader's images/s on a dataset (from disk with
+    each worker count, and from memory)."""
     import dataclasses
     import json
     import tempfile
@@ -506,6 +507,7 @@ def bench_train(
             build_dataset([Entry([rec], "GL", "train", name="flight")], load_rig("bit-mid40-zed2"), BuildConfig(k=10),
                           dataset)
         rows += [loader_throughput(dataset, size, batch, w) for w in counts]
+        rows.append(loader_throughput(dataset, size, batch, 0, cached=True))
     if as_json:
         typer.echo(json.dumps({"meta": {"threads": threads, "steps": steps, "device": device, "amp": amp},
                                "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))

@@ -15,7 +15,7 @@ import pytest
 import torch
 from fusion_train.checkpoint import load_checkpoint
 from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
-from fusion_train.data import Normalization
+from fusion_train.data import DetectionDataset, Normalization
 from fusion_train.model import build_model
 from fusion_train.trainer import train, validate
 
@@ -67,8 +67,9 @@ def test_nano_model_overfits_a_handful_of_samples(small_dataset: Path, tmp_path:
     cpu = time.process_time() - t0
     ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
     data = Dataset(ds)
-    m = validate(_model_of(ckpt), data, data.select(split="train"), "fused",
-                 Normalization.from_dict(ckpt["normalization"]), cfg)
+    rows = data.select(split="train")
+    m = validate(_model_of(ckpt), DetectionDataset(data, rows, "fused", Normalization.from_dict(ckpt["normalization"]),
+                                                   cfg.imgsz), cfg)
     assert m > 0.9, f"mAP-50 {m:.3f} on the training samples"
     assert cpu < 120, f"{cpu:.0f} CPU seconds (both cores) for the overfitting run"
     losses = [float(r["loss"]) for r in _log(tmp_path / "run")]

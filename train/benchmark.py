@@ -123,11 +123,17 @@ def train_throughput(model_cfg: ModelConfig, imgsz: tuple[int, int], batch: int,
 
 
 def loader_throughput(dataset: str | Path, imgsz: tuple[int, int], batch: int, workers: int,
-                      modality: str = "fused", batches: int = 20, augment: AugmentConfig | None = None) -> ThroughputRow:
-    """Images per second the training loader delivers (after its first batch, which pays the start-up)."""
+                      modality: str = "fused", batches: int = 20, augment: AugmentConfig | None = None,
+                      cached: bool = False) -> ThroughputRow:
+    """Images per second the training loader delivers (after its first batch, which pays the start-up).
+
+    ``cached``: samples preloaded into memory (``cache: ram``), else read from disk.
+    """
     ds = Dataset(dataset)
     rows = read_split(ds, "train")
     data = DetectionDataset(ds, rows, modality, Normalization(), imgsz, augment or AugmentConfig())
+    if cached:
+        data.preload()
     sampler = EpochSampler(len(rows), 0)
     loader = torch.utils.data.DataLoader(data, batch_size=batch, sampler=sampler, num_workers=workers,
                                          collate_fn=collate, persistent_workers=workers > 0,
@@ -144,7 +150,8 @@ def loader_throughput(dataset: str | Path, imgsz: tuple[int, int], batch: int, w
                 break
         epoch += 1
     rate = seen / (time.perf_counter() - t0)
-    return ThroughputRow(f"loader ({workers} workers)", "-", imgsz, batch, rate, batches)
+    source = "memory" if cached else "disk"
+    return ThroughputRow(f"loader ({source}, {workers} workers)", "-", imgsz, batch, rate, batches)
 
 
 def format_latency_table(rows: list[LatencyRow]) -> str:

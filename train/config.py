@@ -94,6 +94,9 @@ class TrainConfig(StrictModel):
     loss: LossConfig = Field(default_factory=LossConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     workers: int = Field(-1, ge=-1, description="Data-loader processes per training process (-1: automatic).")
+    cache: Literal["auto", "ram", "none"] = Field(
+        "auto", description="Keep decoded train and val samples in memory (auto: when they fit in a quarter of "
+        "the available memory).")
     val_conf: float = Field(0.005, ge=0, le=1, description="Score threshold of validation detections.")
     val_nms: float = Field(0.45, gt=0, le=1, description="NMS IoU of validation detections.")
     val_every: int = Field(1, ge=1, description="Validate every this many epochs (and after the last).")

@@ -22,6 +22,7 @@ same images.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 
@@ -136,6 +137,25 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.ds, self.rows, self.modality, self.norm = ds, list(rows), modality, norm
         self.imgsz = tuple(imgsz)
         self.augment, self.seed = augment, seed
+        self._cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+
+    def preload(self, progress: bool = False) -> None:
+        """Read every sample into memory once (the PNGs' decoding is most of a sample's cost).
+
+        Called before the loader starts its processes, which then share the
+        arrays copy-on-write. About ``9 * width * height`` bytes per sample.
+        """
+        rows = self.rows
+        if progress:
+            from tqdm import tqdm
+
+            rows = tqdm(rows, desc="caching samples", unit="sample", leave=False, dynamic_ncols=True)
+        self._cache = [load_raw(self.ds, row) for row in rows]
+
+    def _raw(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self._cache is not None:
+            return self._cache[index]
+        return load_raw(self.ds, self.rows[index])
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -149,7 +169,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         cfg = self.augment
         if cfg is None:
-            bgr, png, boxes = load_raw(self.ds, self.rows[index])
+            bgr, png, boxes = self._raw(index)
             lb = self.letterbox(index)
             bgr, png, boxes = augment.affine(bgr, png, boxes, lb.scale, lb.shift, self.imgsz)
         else:
@@ -178,10 +198,20 @@ class DetectionDataset(torch.utils.data.Dataset):
 
     def _flipped_raw(self, index: int, rng: np.random.Generator,
                      cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        bgr, png, boxes = load_raw(self.ds, self.rows[index])
+        bgr, png, boxes = self._raw(index)
         if cfg.hflip and rng.random() < cfg.hflip:
             bgr, png, boxes = augment.hflip(bgr, png, boxes)
         return bgr, png, boxes
+
+
+def cache_fits(ds: Dataset, n_samples: int, processes: int = 1, fraction: float = 0.25) -> bool:
+    """Whether ``n_samples`` decoded samples (per process) fit in ``fraction`` of the available memory."""
+    need = n_samples * ds.width * ds.height * 9 * processes
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return False
+    return need <= fraction * available
 
 
 def collate(batch: list[tuple[torch.Tensor, torch.Tensor, int]]) -> tuple[torch.Tensor, torch.Tensor, list[int]]:

@@ -39,7 +39,15 @@ from fusion_train.anchors import kmeans_anchors, mean_best_iou
 from fusion_train.augment import letterbox_params
 from fusion_train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from fusion_train.config import MODALITY_CHANNELS, ModelConfig, TrainConfig
-from fusion_train.data import DetectionDataset, EpochSampler, Normalization, collate, estimate_xyz_scale, read_split
+from fusion_train.data import (
+    DetectionDataset,
+    EpochSampler,
+    Normalization,
+    cache_fits,
+    collate,
+    estimate_xyz_scale,
+    read_split,
+)
 from fusion_train.loss import GaussianYoloLoss
 from fusion_train.metrics import mean_ap
 from fusion_train.model import GaussianYOLOv3, build_model, count_parameters
@@ -280,6 +288,11 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
     per_rank = max(1, cfg.batch // dinfo.world)
     workers = _auto_workers(cfg, dev, dinfo.world)
     train_data = DetectionDataset(ds, train_rows, modality, norm, cfg.imgsz, cfg.augment, seed=cfg.seed)
+    val_data = DetectionDataset(ds, val_rows, modality, norm, cfg.imgsz, None)
+    if cfg.cache == "ram" or (cfg.cache == "auto" and cache_fits(ds, len(train_rows) + len(val_rows), dinfo.world)):
+        train_data.preload(progress and dinfo.main)
+        if dinfo.main:
+            val_data.preload(progress)
     sampler = EpochSampler(len(train_rows), cfg.seed, True, dinfo.rank, dinfo.world)
     loader = torch.utils.data.DataLoader(train_data, batch_size=per_rank, sampler=sampler, num_workers=workers,
                                          collate_fn=collate, pin_memory=dev.type == "cuda",
@@ -394,7 +407,7 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
         val = None
         last_epoch = epoch + 1 == cfg.epochs
         if dinfo.main and val_rows and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
-            val = validate(ema.model if ema is not None else model, ds, val_rows, modality, norm, cfg, use_amp)
+            val = validate(ema.model if ema is not None else model, val_data, cfg, use_amp)
         if dinfo.main:
             improved = val is not None and (best is None or val > best)
             if improved:
@@ -436,16 +449,14 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
                         images_seen / max(total, 1e-9), n_params, notes, dinfo.rank)
 
 
-def validate(model: GaussianYOLOv3, ds: Dataset, rows: list, modality: str, norm: Normalization, cfg: TrainConfig,
-             amp: bool = False) -> float:
-    """mAP-50 (darknet all-point) of ``model`` on ``rows``."""
-    data = DetectionDataset(ds, rows, modality, norm, cfg.imgsz, None)
+def validate(model: GaussianYOLOv3, data: DetectionDataset, cfg: TrainConfig, amp: bool = False) -> float:
+    """mAP-50 (darknet all-point) of ``model`` on an evaluation dataset (no augmentation)."""
     dets, truths = [], []
     for _, det, truth in predict(model, data, batch=max(1, min(cfg.batch, 16)), conf=cfg.val_conf,
                                  nms=cfg.val_nms, amp=amp):
         dets.append(det[:, :6])
         truths.append(truth)
-    return mean_ap(dets, truths, len(ds.classes), 0.5)[0]
+    return mean_ap(dets, truths, len(data.ds.classes), 0.5)[0]
 
 
 def _load_initial(model: GaussianYOLOv3, path: Path, modality: str) -> str:
