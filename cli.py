@@ -300,7 +300,8 @@ def train(
     if summary.rank != 0:
         return
     best = "no validation" if summary.best_map50 is None else f"best val mAP-50 {summary.best_map50:.4f}"
-    _say(f"wrote {summary.best} and {summary.last}: {summary.epochs} epochs in {summary.seconds:.1f} s "
+    epochs_done = f"{summary.epochs} epoch" + ("s" if summary.epochs != 1 else "")
+    _say(f"wrote {summary.best} and {summary.last}: {epochs_done} in {summary.seconds:.1f} s "
          f"({summary.images_per_s:.1f} img/s), {best}")
 
 

@@ -20,7 +20,7 @@ from fusion_train.model import build_model
 from fusion_train.trainer import train, validate
 
 from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import InputError, StateError
+from fusion_data.errors import ConfigError, InputError, StateError
 
 NANO = ModelConfig(name="nano", width=0.125, depth=0.1)
 NO_AUGMENT = AugmentConfig(hflip=0, scale=0, translate=0, hue=0, saturation=1, exposure=1)
@@ -231,3 +231,29 @@ def test_cli_train_end_to_end(small_dataset: Path, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     assert "val mAP-50" in r.stdout and "wrote" in r.stdout
     assert load_checkpoint(tmp_path / "run" / "best.pt")["modality"] == "xyz"
+
+
+def test_ema_and_cpu_mixed_precision_train_and_resume(small_dataset: Path, tmp_path: Path) -> None:
+    """EMA weights are kept, validated and checkpointed; bf16 autocast on the CPU trains without NaN."""
+    cfg = QUICK.model_copy(update={"ema": True, "amp": "on", "epochs": 1})
+    train(small_dataset, "fused", NANO, cfg, tmp_path / "run", say=_quiet)
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt["ema"] is not None and ckpt["ema_updates"] == ckpt["iteration"]
+    assert any(not torch.equal(ckpt["ema"][k], ckpt["state_dict"][k]) for k in ckpt["state_dict"]
+               if ckpt["state_dict"][k].dtype.is_floating_point)
+    train(small_dataset, "fused", NANO, cfg, tmp_path / "run", resume=True, epochs=2, say=_quiet)
+    again = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert again["epoch"] == 2 and again["ema_updates"] == again["iteration"]
+    assert [r["epoch"] for r in _log(tmp_path / "run")] == ["1", "2"]
+
+
+def test_tensorboard_scalars_or_a_clear_error(small_dataset: Path, tmp_path: Path) -> None:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        with pytest.raises(ConfigError, match="pip install tensorboard"):
+            train(small_dataset, "fused", NANO, QUICK, tmp_path / "run", tensorboard=True, say=_quiet)
+        assert not (tmp_path / "run").exists()
+        return
+    train(small_dataset, "fused", NANO, QUICK, tmp_path / "run", tensorboard=True, say=_quiet)
+    assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))

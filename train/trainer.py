@@ -233,6 +233,8 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
             resumed run's dataset differs.
     """
     out = Path(out)
+    if tensorboard:
+        _summary_writer()  # a missing package is an error before anything is written
     if weights is not None and not Path(weights).is_file():
         raise InputError(f"{weights}: no such weights file")
     dinfo, dev = _init_distributed(resolve_device(device))
@@ -333,14 +335,10 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
              "train": cfg.model_dump(mode="json"), "normalization": norm.to_dict(), "device": str(dev),
              "world_size": dinfo.world}, sort_keys=False), encoding="utf-8")
         if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                raise ConfigError("--tensorboard needs the tensorboard package (pip install tensorboard)") from None
-            writer = SummaryWriter(str(out / "tb"))
+            writer = _summary_writer()(str(out / "tb"))
         say(f"training {model_cfg.name} ({n_params:,} parameters, {modality}: "
             f"{','.join(MODALITY_CHANNELS[modality])}) on {len(train_rows)} samples ({len(val_rows)} val), "
-            f"{cfg.imgsz[0]}x{cfg.imgsz[1]}, batch {cfg.batch}, {cfg.epochs} epochs, {dev}"
+            f"{cfg.imgsz[0]}x{cfg.imgsz[1]}, batch {cfg.batch}, {cfg.epochs} epoch{'s' if cfg.epochs != 1 else ''}, {dev}"
             + (f" x{dinfo.world}" if dinfo.world > 1 else "") + (", mixed precision" if use_amp else ""))
         for n in notes:
             say(f"  {n}")
@@ -457,6 +455,14 @@ def validate(model: GaussianYOLOv3, data: DetectionDataset, cfg: TrainConfig, am
         dets.append(det[:, :6])
         truths.append(truth)
     return mean_ap(dets, truths, len(data.ds.classes), 0.5)[0]
+
+
+def _summary_writer() -> type:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise ConfigError("--tensorboard needs the tensorboard package (pip install tensorboard)") from None
+    return SummaryWriter
 
 
 def _load_initial(model: GaussianYOLOv3, path: Path, modality: str) -> str:

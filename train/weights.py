@@ -77,10 +77,10 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
     raw = path.read_bytes()
     if len(raw) < 16:
         raise InputError(f"{path}: too short for a darknet weight file")
-    major, minor, _revision = np.frombuffer(raw[:12], np.int32)
-    seen_bytes = 8 if major * 10 + minor >= 2 and major < 1000 and minor < 1000 else 4
-    if major > 1000 or minor > 1000:
+    major, minor, _revision = (int(v) for v in np.frombuffer(raw[:12], np.int32))
+    if not (0 <= major < 1000 and 0 <= minor < 1000):
         raise InputError(f"{path}: not a darknet weight file (header version {major}.{minor})")
+    seen_bytes = 8 if major * 10 + minor >= 2 else 4
     body = raw[12 + seen_bytes:]
     if len(body) % 4:
         raise InputError(f"{path}: truncated darknet weight file ({len(body)} bytes after the header)")
