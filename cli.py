@@ -230,6 +230,13 @@ def inspect(
         _say(f"preview: {make_preview(ds, preview)}")
 
 
+def yaml_dump(data: dict) -> str:
+    """Plain YAML of a dict, in its own key order."""
+    import yaml
+
+    return yaml.safe_dump(data, sort_keys=False)
+
+
 def _imgsz(text: str) -> tuple[int, int]:
     """``512`` or ``672x384`` -> (width, height)."""
     from fusion_data.errors import ConfigError
@@ -246,9 +253,9 @@ def _imgsz(text: str) -> tuple[int, int]:
 @app.command()
 def train(
     dataset: Path = typer.Argument(..., help="Dataset folder (format version 1)."),
-    modality: Literal["fused", "rgb", "xyz"] = typer.Option("fused", "--modality", "-m",
-                                                            help="fused: RGBXYZ (6 channels); rgb: vision only; "
-                                                            "xyz: LiDAR only."),
+    modality: Literal["fused", "rgb", "xyz"] | None = typer.Option(None, "--modality", "-m",
+                                                                   help="fused: RGBXYZ (6 channels); rgb: vision "
+                                                                   "only; xyz: LiDAR only.", show_default="fused"),
     model: str = typer.Option("full", "--model", help="Model preset (full, small, nano) or YAML."),
     config: str = typer.Option("default", "--config", help="Training preset (default, cpu) or YAML."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Run folder.", show_default="runs/<modality>"),
@@ -273,7 +280,8 @@ def train(
     from fusion_data.errors import ConfigError
 
     if resume is not None:
-        given = [name for name, v in (("--model", model != "full"), ("--config", config != "default"),
+        given = [name for name, v in (("--modality", modality), ("--model", model != "full"),
+                                      ("--config", config != "default"),
                                       ("--imgsz", imgsz), ("--batch", batch), ("--weights", weights),
                                       ("--anchors", anchors != "config"), ("--seed", seed),
                                       ("--workers", workers)) if v]
@@ -281,6 +289,12 @@ def train(
             raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(given)}")
         if out is not None and out.resolve() != resume.resolve():
             raise ConfigError("--resume RUN writes into RUN; drop --out or give the same folder")
+        if show_config:
+            from fusion_train.checkpoint import load_checkpoint
+
+            ckpt = load_checkpoint(resume / "last.pt")
+            typer.echo(yaml_dump({"model": ckpt["model"], "train": ckpt.get("train_config")}), nl=False)
+            return
     model_cfg = load_model(ModelConfig, resolve_preset("model", model))
     data = load_model(TrainConfig, resolve_preset("train", config)).model_dump()
     data.update({k: v for k, v in {"epochs": epochs, "batch": batch, "workers": workers, "seed": seed}.items()
@@ -293,6 +307,7 @@ def train(
         return
     from fusion_train.trainer import train as run
 
+    modality = modality or "fused"
     run_dir = resume if resume is not None else (out if out is not None else Path("runs") / modality)
     summary = run(dataset, modality, model_cfg, cfg, run_dir, device=device, weights=weights,
                   resume=resume is not None, anchors=anchors, progress=_settings.progress, say=_say,
@@ -303,6 +318,96 @@ def train(
     epochs_done = f"{summary.epochs} epoch" + ("s" if summary.epochs != 1 else "")
     _say(f"wrote {summary.best} and {summary.last}: {epochs_done} in {summary.seconds:.1f} s "
          f"({summary.images_per_s:.1f} img/s), {best}")
+
+
+@app.command("eval")
+def eval_(
+    models: list[Path] = typer.Argument(..., help="Checkpoints (.pt), ONNX (.onnx) or TorchScript (.torchscript) "
+                                        "files."),
+    data: Path = typer.Option(..., "--data", "-d", help="Dataset folder."),
+    split: str = typer.Option("test", "--split", help="Split to evaluate."),
+    subsets: str = typer.Option("GL,LL,CD,GL-D", "--subsets", help="Subsets to include, comma separated."),
+    iou: float = typer.Option(0.5, "--iou", min=0.0, max=1.0, help="IoU threshold of the headline AP."),
+    conf: float = typer.Option(0.005, "--conf", min=0.0, max=1.0, help="Score threshold of kept detections."),
+    nms: float = typer.Option(0.45, "--nms", min=0.0, max=1.0, help="NMS IoU threshold."),
+    batch: int = typer.Option(8, "--batch", min=1, help="Images per inference batch."),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto (checkpoints, TorchScript)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Output folder.",
+                                    show_default="runs/eval/<dataset>"),
+) -> None:
+    """AP per row of the paper's Table III (GL, LL, CD, SUM, GL-D+SUM) for each model; with several models,
+    Table III itself."""
+    from fusion_data.errors import ConfigError
+    from fusion_eval.evaluate import EvalSettings, evaluate
+    from fusion_eval.table import table, to_csv, to_latex, to_markdown
+    from fusion_train.trainer import resolve_device
+
+    chosen = tuple(s.strip() for s in subsets.split(",") if s.strip())
+    unknown = [s for s in chosen if s not in ("GL", "LL", "CD", "GL-D")]
+    if unknown or not chosen:
+        raise ConfigError(f"--subsets {subsets!r}: choose from GL, LL, CD, GL-D")
+    settings = EvalSettings(split=split, subsets=chosen, iou=iou, conf=conf, nms=nms, batch=batch)
+    root = out if out is not None else Path("runs") / "eval" / data.name
+    names = [m.stem if len(models) == len({p.stem for p in models}) else f"{m.parent.name}-{m.stem}"
+             for m in models]
+    results = []
+    for model, name in zip(models, names):
+        folder = root / name if len(models) > 1 else root
+        results.append(evaluate(model, data, settings, folder, device=resolve_device(device),
+                                progress=_settings.progress, say=_say))
+        _say(f"  results: {folder / 'results.json'}")
+    if len(results) > 1:
+        parts = table(results)
+        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
+            (root / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
+        typer.echo("\nTable III (mAP-50, %):\n" + to_markdown(*parts))
+        _say(f"  tables: {root / 'table.md'}, .csv, .tex")
+
+
+@app.command("table")
+def table_(
+    results: list[Path] = typer.Argument(..., help="results.json files (or the folders holding them)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Folder for table.md, table.csv and table.tex."),
+    metric: Literal["map_darknet", "map_coco", "map_voc11", "map_coco_50_95"] = typer.Option(
+        "map_darknet", "--metric", help="Cell values (darknet all-point AP is the paper's)."),
+) -> None:
+    """The paper's Table III from the results of several fusion eval runs (Markdown; CSV and LaTeX with --out)."""
+    from fusion_eval.results import read_results
+    from fusion_eval.table import table, to_csv, to_latex, to_markdown
+
+    parts = table([read_results(p) for p in results], metric)
+    typer.echo(to_markdown(*parts))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
+            (out / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
+        _say(f"wrote {out / 'table.md'}, table.csv, table.tex")
+
+
+@app.command("export")
+def export_(
+    checkpoint: Path = typer.Argument(..., help="Checkpoint (.pt) to export."),
+    fmt: Literal["onnx", "torchscript"] = typer.Option("onnx", "--format", "-f", help="Output format."),
+    imgsz: str | None = typer.Option(None, "--imgsz", help="Input size N or WxH.",
+                                     show_default="the training size"),
+    dynamic: bool = typer.Option(False, "--dynamic", help="Dynamic height and width too (batch always is)."),
+    opset: int = typer.Option(17, "--opset", min=9, help="ONNX opset."),
+    half: bool = typer.Option(False, "--half", help="float16 weights and input (for GPUs)."),
+    raw_only: bool = typer.Option(False, "--raw-only", help="Only the raw head outputs, no decoded detections."),
+    device: str = typer.Option("cpu", "--device", help="Device to trace on (cuda for --half)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Output file.", show_default="beside the checkpoint"),
+) -> None:
+    """A checkpoint as ONNX or TorchScript, with its metadata; parity with PyTorch is checked before writing."""
+    from fusion_train.export import export
+    from fusion_train.trainer import resolve_device
+
+    summary = export(checkpoint, fmt, out, _imgsz(imgsz) if imgsz else None, dynamic, opset, half, raw_only,
+                     resolve_device(device))
+    m = summary.metadata
+    opset_note = f", opset {m['opset']}" if fmt == "onnx" else ""
+    _say(f"wrote {summary.path} ({fmt}{opset_note}, {m['modality']} "
+         f"{','.join(m['channels'])}, {m['imgsz'][0]}x{m['imgsz'][1]}{', dynamic size' if dynamic else ''}, "
+         f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g})")
 
 
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",

@@ -103,7 +103,7 @@ def test_decode_hand_set_logits() -> None:
     logits = [0.4, -1.0, -0.3, 0.2, 0.5, 1.5, -0.25, -2.0, 2.0, -1.0, 0.8]
     for v, x in enumerate(logits):
         outs[1][0, 2 * 11 + v, 2, 4] = x
-    d = decode(outs, ANCHORS, hw, c)
+    d = decode(outs, ANCHORS, c)
     assert d.shape == (1, 3 * (6 + 24 + 96), 11)
     # rows: stride 32 first (3 anchors x 6 cells), then anchor 2 of stride 16 after anchors 0, 1 (24 cells each)
     row = d[0, 18 + 2 * 24 + 2 * 6 + 4].tolist()
@@ -121,7 +121,7 @@ def test_decode_hand_set_logits() -> None:
 def test_decode_against_brute_force(hw: tuple[int, int], c: int, batch: int) -> None:
     g = torch.Generator().manual_seed(sum(hw) + c)
     outs = [torch.randn(batch, 3 * (9 + c), hw[0] // s, hw[1] // s, generator=g) for s, _ in HEADS]
-    got = decode(tuple(outs), ANCHORS, hw, c)
+    got = decode(tuple(outs), ANCHORS, c)
     ref = brute_decode(outs, hw, c)
     assert got.dtype == torch.float32
     assert got.shape == ref.shape == (batch, sum(3 * (hw[0] // s) * (hw[1] // s) for s, _ in HEADS), 9 + c)
@@ -132,16 +132,16 @@ def test_decode_huge_size_logit_stays_finite() -> None:
     outs = raw_zeros(1, (64, 64))
     outs[0][0, 4, 0, 0] = 1000.0
     outs[0][0, 6, 0, 0] = 90.0
-    d = decode(outs, ANCHORS, (64, 64), 1)
+    d = decode(outs, ANCHORS, 1)
     assert torch.isfinite(d).all()
 
 
 def test_decode_half_precision_input() -> None:
     outs = raw_zeros(1, (64, 64))
     outs[2][0, 0, 3, 5] = 1.0
-    d16 = decode([o.half() for o in outs], ANCHORS, (64, 64), 1)
+    d16 = decode([o.half() for o in outs], ANCHORS, 1)
     assert d16.dtype == torch.float32
-    assert torch.allclose(d16, decode(outs, ANCHORS, (64, 64), 1), atol=1e-3)
+    assert torch.allclose(d16, decode(outs, ANCHORS, 1), atol=1e-3)
 
 
 # --- postprocess ---------------------------------------------------------------------------------------------

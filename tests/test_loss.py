@@ -234,11 +234,12 @@ def test_batch_division_and_image_index() -> None:
     assert g[0, [ch(k, v, C) for v in range(8)]].abs().sum() == 0
 
 
-def test_obj_normalizer_scales_the_positive_term() -> None:
+def test_obj_normalizer_scales_the_whole_objectness_term() -> None:
+    """As the AlexeyAB port: obj_normalizer * (t - output) for positives and negatives alike."""
     outs, targets = one_box_case()
     parts = GaussianYoloLoss(torch.tensor(ANCHORS), C, LossConfig(obj_normalizer=2.5))(outs, targets, HW)
     negatives = n_anchors(HW) - 1
-    assert val(parts.obj) == pytest.approx(negatives * math.log(2) + 2.5 * softplus(-LOGITS[8]), rel=1e-5)
+    assert val(parts.obj) == pytest.approx(2.5 * (negatives * math.log(2) + softplus(-LOGITS[8])), rel=1e-5)
 
 
 def test_later_box_overwrites_earlier_at_same_anchor_and_cell() -> None:

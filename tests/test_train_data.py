@@ -431,9 +431,9 @@ def test_transform_boxes_clips_and_drops():
                       [2, -90, 0, 10, 10],   # a tenth left: dropped (under 20 % of its area)
                       [3, 200, 0, 220, 10],  # outside: dropped
                       [4, 95, 95, 105, 105],  # a quarter left: kept
-                      [5, 10, 10, 11.5, 30]])  # thinner than 2 px from the start: dropped
+                      [5, 10, 10, 11.5, 30]])  # thinner than 2 px but whole: kept (a far-away target)
     out = augment.transform_boxes(boxes.astype(np.float64), 1.0, (0, 0), (100, 100))
-    np.testing.assert_allclose(out, [[0, 0, 0, 10, 10], [4, 95, 95, 100, 100]])
+    np.testing.assert_allclose(out, [[0, 0, 0, 10, 10], [4, 95, 95, 100, 100], [5, 10, 10, 11.5, 30]])
     assert augment.transform_boxes(np.zeros((0, 5)), 2.0, (1, 1), (10, 10)).shape == (0, 5)
 
 

@@ -21,7 +21,7 @@ from fusion_train.checkpoint import load_checkpoint, rng_state, save_checkpoint,
 from fusion_train.config import ModelConfig
 from fusion_train.data import Normalization
 from fusion_train.model import build_model
-from fusion_train.weights import is_darknet_file, load_darknet_weights, load_shared_weights
+from fusion_train.weights import darknet_layers, is_darknet_file, load_darknet_weights, load_shared_weights
 
 from fusion_data.errors import InputError
 
@@ -198,12 +198,11 @@ def test_darknet_file_of_another_width(tmp_path):
     assert str(path) in str(err.value)
 
 
-def test_darknet_file_of_another_class_count(tmp_path):
+def test_darknet_file_of_another_class_count_leaves_the_output_layers(tmp_path):
     path = tmp_path / "coco.weights"
     write_darknet(path, nano("rgb", classes=80), seed=7)
-    with pytest.raises(InputError) as err:
-        load_darknet_weights(nano("rgb", classes=2), path, "rgb")
-    assert str(path) in str(err.value)
+    model = nano("rgb", classes=2)
+    assert load_darknet_weights(model, path, "rgb") == len(darknet_layers(model)) - 3
 
 
 def test_darknet_into_fused_model(tmp_path):
@@ -468,3 +467,32 @@ def test_shared_weights_of_another_depth_is_an_error():
     state = randomised(nano("rgb", config=ModelConfig(width=0.125, depth=0.5)), seed=14)
     with pytest.raises(InputError, match="deeper model"):
         load_shared_weights(nano("rgb"), state, "rgb", "rgb")
+
+
+def test_a_standard_yolov3_file_fills_all_but_the_output_layers(tmp_path: Path):
+    """yolov3.weights-shaped: heads of 3 x (5 + 80) outputs; everything else loads, the output convs stay."""
+    model = nano("rgb", classes=1)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    rng = np.random.default_rng(21)
+    chunks = [np.array([0, 2, 0], np.int32).tobytes(), np.array([123], np.int64).tobytes()]
+    expected = {}
+    for i, (conv, bn) in enumerate(darknet_layers(model)):
+        out_c, in_c, k, _ = conv.weight.shape
+        if bn is None:
+            n = 255
+            chunks.append(rng.standard_normal(n + n * in_c * k * k).astype(np.float32).tobytes())
+            continue
+        vals = rng.standard_normal(out_c * 4 + out_c * in_c * k * k).astype(np.float32)
+        vals[out_c * 3:out_c * 4] = np.abs(vals[out_c * 3:out_c * 4])
+        chunks.append(vals.tobytes())
+        expected[id(conv)] = vals[out_c * 4:].reshape(out_c, in_c, k, k)
+    path = tmp_path / "yolov3.weights"
+    path.write_bytes(b"".join(chunks))
+    filled = load_darknet_weights(model, path, "rgb")
+    layers = darknet_layers(model)
+    assert filled == len(layers) - 3
+    for conv, bn in layers:
+        if bn is None:
+            assert torch.equal(conv.weight, before[next(k for k, v in model.named_parameters() if v is conv.weight)])
+        else:
+            np.testing.assert_array_equal(conv.weight.detach().numpy(), expected[id(conv)])

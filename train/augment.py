@@ -72,7 +72,7 @@ def affine(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray, scale: float, sh
     """Map both images by ``p' = scale * p + shift`` (edge coordinates) onto an ``out_wh`` canvas.
 
     Returns the warped BGR and XYZ images and the boxes, clipped to the canvas;
-    boxes left smaller than :data:`MIN_BOX_PX` or with less than
+    boxes cut by the border to less than :data:`MIN_BOX_PX` or to less than
     :data:`MIN_BOX_AREA_KEPT` of their area are dropped.
     """
     # OpenCV samples at pixel centres: p_c = p_e - 0.5
@@ -80,8 +80,8 @@ def affine(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray, scale: float, sh
     ty = shift[1] + 0.5 * scale - 0.5
     m = np.array([[scale, 0.0, tx], [0.0, scale, ty]])
     w, h = out_wh
-    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    out_bgr = cv2.warpAffine(bgr, m, (w, h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=PAD_BGR)
+    out_bgr = cv2.warpAffine(bgr, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=PAD_BGR)
     out_xyz = cv2.warpAffine(xyz, m, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=(0, 0, 0))
     return out_bgr, out_xyz, transform_boxes(boxes, scale, shift, out_wh)
@@ -89,17 +89,21 @@ def affine(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray, scale: float, sh
 
 def transform_boxes(boxes: np.ndarray, scale: float, shift: tuple[float, float],
                     out_wh: tuple[int, int]) -> np.ndarray:
-    """Boxes under ``p' = scale * p + shift``, clipped to the canvas, small remnants dropped."""
+    """Boxes under ``p' = scale * p + shift``, clipped to the canvas, small remnants of cut boxes dropped."""
     if not len(boxes):
         return boxes.reshape(0, 5)
     b = boxes.astype(np.float64).copy()
     b[:, [1, 3]] = b[:, [1, 3]] * scale + shift[0]
     b[:, [2, 4]] = b[:, [2, 4]] * scale + shift[1]
     area = (b[:, 3] - b[:, 1]) * (b[:, 4] - b[:, 2])
+    before = b[:, 1:].copy()
     b[:, [1, 3]] = b[:, [1, 3]].clip(0, out_wh[0])
     b[:, [2, 4]] = b[:, [2, 4]].clip(0, out_wh[1])
     bw, bh = b[:, 3] - b[:, 1], b[:, 4] - b[:, 2]
-    keep = (bw >= MIN_BOX_PX) & (bh >= MIN_BOX_PX) & (bw * bh >= MIN_BOX_AREA_KEPT * np.maximum(area, 1e-12))
+    cut = (b[:, 1:] != before).any(1)
+    remnant = (bw >= MIN_BOX_PX) & (bh >= MIN_BOX_PX) & (bw * bh >= MIN_BOX_AREA_KEPT * np.maximum(area, 1e-12))
+    # a small box left whole is kept (a far-away UAV is a target, not background); only remnants of cut ones go
+    keep = (bw > 0) & (bh > 0) & (remnant | ~cut)
     return b[keep]
 
 

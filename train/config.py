@@ -57,7 +57,7 @@ class LossConfig(StrictModel):
         "x, y means and the sigmas, as the reference's hand-written backward pass does.")
     iou_normalizer: float = Field(1.0, ge=0, description="Scale of the box-mean gradient (NLL or GIoU).")
     uc_normalizer: float = Field(1.0, ge=0, description="Scale of the sigma (uncertainty) gradient.")
-    obj_normalizer: float = Field(1.0, ge=0, description="Scale of the positives' objectness term.")
+    obj_normalizer: float = Field(1.0, ge=0, description="Scale of the objectness term.")
     ignore_thresh: float = Field(0.5, ge=0, le=1, description="Negatives whose best IoU exceeds this are ignored.")
 
 
@@ -100,7 +100,7 @@ class TrainConfig(StrictModel):
     val_conf: float = Field(0.005, ge=0, le=1, description="Score threshold of validation detections.")
     val_nms: float = Field(0.45, gt=0, le=1, description="NMS IoU of validation detections.")
     val_every: int = Field(1, ge=1, description="Validate every this many epochs (and after the last).")
-    seed: int = 0
+    seed: int = Field(0, ge=0)
 
     @field_validator("amp", mode="before")
     @classmethod

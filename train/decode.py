@@ -16,7 +16,7 @@ class in plain torch (no torchvision).
 from __future__ import annotations
 
 import torch
-from fusion_train.model import BOX_VALUES, MASKS
+from fusion_train.model import BOX_VALUES, MASKS, STRIDES
 
 #: Columns of a detection row (``postprocess``).
 DETECTION_COLUMNS = ("x0", "y0", "x1", "y1", "score", "class", "sigma_x", "sigma_y", "sigma_w", "sigma_h")
@@ -28,26 +28,24 @@ def split_head(raw: torch.Tensor, num_classes: int) -> torch.Tensor:
     return raw.view(b, len(MASKS[0]), BOX_VALUES + num_classes, h, w).permute(0, 1, 3, 4, 2)
 
 
-def decode(outputs: tuple[torch.Tensor, ...], anchors: torch.Tensor, input_hw: tuple[int, int],
-           num_classes: int) -> torch.Tensor:
+def decode(outputs: tuple[torch.Tensor, ...], anchors: torch.Tensor, num_classes: int) -> torch.Tensor:
     """Raw outputs of the three heads -> (B, N, 9 + C) decoded rows (layout in the module docstring).
 
     Args:
         outputs: head outputs for strides 32, 16, 8.
         anchors: (9, 2) anchor sizes in input pixels.
-        input_hw: the network input's height and width.
         num_classes: C.
     """
     rows = []
-    in_h, in_w = input_hw
-    for raw, mask in zip(outputs, MASKS):
+    for raw, mask, stride in zip(outputs, MASKS, STRIDES):
         p = split_head(raw.float(), num_classes)
         _, _, gh, gw, _ = p.shape
         gy, gx = torch.meshgrid(torch.arange(gh, device=raw.device, dtype=torch.float32),
                                 torch.arange(gw, device=raw.device, dtype=torch.float32), indexing="ij")
         anchor = anchors[list(mask)].to(raw.device, torch.float32).view(1, len(mask), 1, 1, 2)
-        cx = (gx + p[..., 0].sigmoid()) * (in_w / gw)
-        cy = (gy + p[..., 2].sigmoid()) * (in_h / gh)
+        # the strides are constants (inputs are multiples of 32), so an exported graph keeps any input size
+        cx = (gx + p[..., 0].sigmoid()) * stride
+        cy = (gy + p[..., 2].sigmoid()) * stride
         wh = torch.exp(p[..., [4, 6]].clamp(max=20.0)) * anchor
         sigmas = p[..., [1, 3, 5, 7]].sigmoid()
         rest = p[..., 8:].sigmoid()
@@ -102,9 +100,8 @@ def postprocess(decoded: torch.Tensor, conf: float = 0.005, iou: float = 0.45, m
             idx, cls, s = idx[top], cls[top], s[top]
         r = rows[idx]
         corners = torch.cat([r[:, :2] - r[:, 2:4] / 2, r[:, :2] + r[:, 2:4] / 2], 1)
-        # one NMS over all classes, classes kept apart by offsets larger than the span of all boxes
-        span = corners.max() - corners.min() + 1 if len(corners) else corners.new_zeros(())
-        offset = cls[:, None].to(corners.dtype) * span
-        keep = nms(corners + offset, s, iou)[:max_det]
+        kept = [k[nms(corners[k], s[k], iou)] for c in cls.unique() for k in [(cls == c).nonzero()[:, 0]]]
+        keep = torch.cat(kept) if kept else cls.new_zeros(0)
+        keep = keep[s[keep].argsort(descending=True)][:max_det]
         out.append(torch.cat([corners[keep], s[keep, None], cls[keep, None].to(corners.dtype), r[keep, 4:8]], 1))
     return out

@@ -30,7 +30,7 @@ updates.
 
 Options from the AlexeyAB port: ``iou_normalizer`` and ``uc_normalizer``
 scale the gradient of the box means and of the sigmas (the reported loss is
-unchanged), ``obj_normalizer`` the positives' objectness term, and
+unchanged), ``obj_normalizer`` the objectness term, and
 ``box: nll+giou`` trains the box means with 1 - GIoU instead of the NLL,
 the sigmas still with the NLL.
 
@@ -189,7 +189,8 @@ class GaussianYoloLoss:
                 gxf, gyf = t[:, 2] / sx, t[:, 3] / sy
                 i = gxf.long().clamp(0, gw - 1)
                 j = gyf.long().clamp(0, gh - 1)
-                # a later box overwrites an earlier one at the same anchor and cell, as in darknet
+                # a later box overwrites an earlier one at the same anchor and cell (its box, as darknet; darknet
+                # also keeps the earlier box's class as a second positive class, we keep the later one only)
                 key = ((b_idx * na + a_idx) * gh + j) * gw + i
                 order = torch.arange(len(key), device=device)
                 last = torch.zeros(int(key.max()) + 1, dtype=torch.long, device=device).scatter_reduce(
@@ -216,12 +217,12 @@ class GaussianYoloLoss:
                                             torch.exp(mus[:, 3].clamp(max=20)) * anchor[a_idx, 1]], 1)
                     box_loss = box_loss + cfg.iou_normalizer * (1.0 - giou(pred_box, t[:, 2:6])).sum()
                 obj_target[sel] = 1.0
-                obj_weight[sel] = cfg.obj_normalizer
+                obj_weight[sel] = 1.0
                 cls_target = F.one_hot(t[:, 1].long(), self.num_classes).float()
                 cls_loss = cls_loss + F.binary_cross_entropy_with_logits(p[..., 9:][sel], cls_target,
                                                                          reduction="sum")
-            obj_loss = obj_loss + (F.binary_cross_entropy_with_logits(p[..., 8], obj_target, reduction="none")
-                                   * obj_weight).sum()
+            obj_loss = obj_loss + cfg.obj_normalizer * (F.binary_cross_entropy_with_logits(
+                p[..., 8], obj_target, reduction="none") * obj_weight).sum()
         box_loss, obj_loss, cls_loss = box_loss / batch, obj_loss / batch, cls_loss / batch
         return LossParts(box_loss + obj_loss + cls_loss, box_loss, obj_loss, cls_loss)
 

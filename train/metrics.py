@@ -1,19 +1,52 @@
-"""Validation mAP-50 as darknet's ``detector map`` computes it (pure numpy; no torch).
+"""Detection metrics as pure functions over arrays (numpy and a numba kernel; no torch).
 
-Per class: the detections of all images sorted by score, best first. A
-detection is a true positive if the ground truth of its class with which it
-has the highest IoU (continuous, no +1 pixel) has IoU > the threshold and has
-not been taken by a better detection; otherwise it is a false positive. AP is
-the area under the all-point interpolated precision-recall curve (the
-precision made monotone from the right); mAP is the mean over the classes that
-have ground truth.
+Inputs, per image: detections (N, 6) ``x0, y0, x1, y1, score, class`` and
+ground truth (M, 5) ``class, x0, y0, x1, y1`` (corner boxes, continuous
+coordinates: IoU without darknet's old +1 pixel), optionally with a boolean
+``ignored`` flag per ground-truth box (difficult / don't-care: neither a true
+nor a false positive).
+
+Two matchings, each as its reference defines it:
+
+- ``darknet`` (darknet's ``detector map``, also VOC's): per class, the
+  detections of all images best score first; a detection's candidate is the
+  ground truth of its class with which it has the highest IoU. IoU above the
+  threshold and candidate not taken yet: true positive (the candidate is
+  taken); candidate ignored: the detection is dropped; otherwise a false
+  positive. A detection whose best ground truth is taken does not fall back
+  to the second best.
+- ``coco`` (pycocotools' ``COCOeval.evaluateImg``): per image and class, the
+  best ``max_dets`` (100) detections, best first, each matched to the
+  not-yet-matched ground truth of highest IoU >= the threshold, preferring
+  boxes that are not ignored; a detection matched to an ignored box is
+  dropped. Ignored boxes are pycocotools' crowd regions (``iscrowd``, the
+  only ignore flag it honours): their overlap is the share of the detection
+  inside them, and they absorb any number of detections.
+
+Average precision from the resulting precision-recall curve:
+
+- ``all_point_ap``: the area under the precision envelope (darknet's default
+  and VOC 2010+), the headline mAP-50 of the paper's Table III;
+- ``voc11_ap``: the mean of the envelope at recall 0, 0.1, ..., 1 (VOC 2007);
+- ``coco101_ap``: pycocotools' 101 recall points, reproduced operation for
+  operation (so the numbers agree with pycocotools to rounding).
+
+mAP is the mean over classes that have ground truth (pycocotools' rule;
+classes without any are reported as None).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
+import numba
 import numpy as np
+
+#: pycocotools' IoU thresholds (0.5:0.05:0.95) and recall points (0:0.01:1), built as it builds them.
+COCO_IOUS = np.linspace(0.5, 0.95, int(np.round((0.95 - 0.5) / 0.05)) + 1, endpoint=True)
+COCO_RECALLS = np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1, endpoint=True)
+TP, FP, DROPPED = 1, 0, 2
 
 
 def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -26,8 +59,126 @@ def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-12)
 
 
+@numba.njit(cache=True)
+def _iou(a: np.ndarray, b: np.ndarray, crowd: bool) -> float:
+    """IoU of detection ``a`` and ground truth ``b``; of a crowd region: the share of ``a`` inside ``b``."""
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    if iw <= 0 or ih <= 0:
+        return 0.0
+    inter = iw * ih
+    area_a = (a[2] - a[0]) * (a[3] - a[1])
+    union = area_a if crowd else area_a + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+@numba.njit(cache=True)
+def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.ndarray, gt_ignored: np.ndarray,
+                  gt_start: np.ndarray, gt_end: np.ndarray, thresholds: np.ndarray, coco: bool) -> np.ndarray:
+    """Flags (T, N) of detections sorted by (image, score desc); ground truth sorted by image (ignored last)."""
+    n, t_count = det_boxes.shape[0], thresholds.shape[0]
+    flags = np.zeros((t_count, n), np.int8)
+    taken = np.zeros((t_count, gt_boxes.shape[0]), np.bool_)
+    for d in range(n):
+        img = det_image[d]
+        g0, g1 = gt_start[img], gt_end[img]
+        if g1 == g0:
+            continue  # false positive at every threshold
+        ious = np.empty(g1 - g0)
+        for g in range(g0, g1):
+            ious[g - g0] = _iou(det_boxes[d], gt_boxes[g], coco and gt_ignored[g])
+        if not coco:
+            best = 0
+            for k in range(1, g1 - g0):
+                if ious[k] > ious[best]:
+                    best = k
+            for t in range(t_count):
+                if ious[best] > thresholds[t]:
+                    g = g0 + best
+                    if gt_ignored[g]:
+                        flags[t, d] = DROPPED
+                    elif not taken[t, g]:
+                        taken[t, g] = True
+                        flags[t, d] = TP
+            continue
+        for t in range(t_count):
+            iou = min(thresholds[t], 1 - 1e-10)
+            m = -1
+            for g in range(g0, g1):
+                if taken[t, g] and not gt_ignored[g]:
+                    continue
+                if m > -1 and not gt_ignored[m] and gt_ignored[g]:
+                    break
+                if ious[g - g0] < iou:
+                    continue
+                iou = ious[g - g0]
+                m = g
+            if m > -1:
+                taken[t, m] = True
+                flags[t, d] = DROPPED if gt_ignored[m] else TP
+    return flags
+
+
+@dataclass
+class Curve:
+    """One class at one IoU threshold: detection scores best first, their TP flags, and the ground-truth count."""
+
+    scores: np.ndarray
+    tp: np.ndarray
+    n_truth: int
+
+    def recall_precision(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cumulative recall and precision after each detection."""
+        ctp = np.cumsum(self.tp)
+        cfp = np.cumsum(~self.tp)
+        return ctp / max(self.n_truth, 1), ctp / np.maximum(ctp + cfp, 1)
+
+
+def match(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], cls: int,
+          iou_thresholds: Sequence[float] = (0.5,), matching: str = "darknet", max_dets: int | None = None,
+          ignored: Sequence[np.ndarray] | None = None) -> list[Curve]:
+    """The precision-recall data of class ``cls`` at each IoU threshold (see the module docstring)."""
+    det_boxes, det_scores, det_image = [], [], []
+    gt_boxes, gt_ign, gt_start, gt_end = [], [], [], []
+    count = 0
+    for i, (det, gt) in enumerate(zip(detections, truths)):
+        d = det[det[:, 5] == cls] if len(det) else np.zeros((0, 6))
+        order = np.argsort(-d[:, 4], kind="mergesort")
+        if max_dets is not None:
+            order = order[:max_dets]
+        det_boxes.append(d[order, :4])
+        det_scores.append(d[order, 4])
+        det_image.append(np.full(len(order), i, np.int64))
+        keep = gt[:, 0] == cls if len(gt) else np.zeros(0, bool)
+        g = gt[keep, 1:5]
+        ign = ignored[i][keep].astype(bool) if ignored is not None and len(gt) else np.zeros(len(g), bool)
+        if matching == "coco":  # pycocotools puts ignored ground truth last (stable)
+            o = np.argsort(ign, kind="mergesort")
+            g, ign = g[o], ign[o]
+        gt_boxes.append(g)
+        gt_ign.append(ign)
+        gt_start.append(count)
+        count += len(g)
+        gt_end.append(count)
+    boxes = np.concatenate(det_boxes).astype(np.float64) if det_boxes else np.zeros((0, 4))
+    scores = np.concatenate(det_scores) if det_scores else np.zeros(0)
+    image = np.concatenate(det_image) if det_image else np.zeros(0, np.int64)
+    gts = np.concatenate(gt_boxes).astype(np.float64) if gt_boxes else np.zeros((0, 4))
+    ign = np.concatenate(gt_ign) if gt_ign else np.zeros(0, bool)
+    flags = _match_kernel(boxes.reshape(-1, 4), image, gts.reshape(-1, 4), ign, np.asarray(gt_start, np.int64),
+                          np.asarray(gt_end, np.int64), np.asarray(iou_thresholds, np.float64), matching == "coco")
+    n_truth = int((~ign).sum())
+    order = np.argsort(-scores, kind="mergesort")  # images in order, then score: pycocotools' global order
+    curves = []
+    for f in flags:
+        f = f[order]
+        kept = f != DROPPED
+        curves.append(Curve(scores[order][kept], f[kept] == TP, n_truth))
+    return curves
+
+
 def all_point_ap(recall: np.ndarray, precision: np.ndarray) -> float:
-    """Area under the monotone envelope of a precision-recall curve (VOC 2010+ / darknet)."""
+    """Area under the monotone envelope of a precision-recall curve (darknet, VOC 2010+)."""
     r = np.concatenate([[0.0], recall, [1.0]])
     p = np.concatenate([[0.0], precision, [0.0]])
     p = np.maximum.accumulate(p[::-1])[::-1]
@@ -35,62 +186,81 @@ def all_point_ap(recall: np.ndarray, precision: np.ndarray) -> float:
     return float(((r[step + 1] - r[step]) * p[step + 1]).sum())
 
 
+def voc11_ap(recall: np.ndarray, precision: np.ndarray) -> float:
+    """VOC 2007's 11-point AP: the mean over t = 0, 0.1, ..., 1 of the best precision at recall >= t."""
+    return float(np.mean([precision[recall >= t].max() if (recall >= t).any() else 0.0
+                          for t in np.linspace(0, 1, 11)]))
+
+
+def coco101_ap(curve: Curve) -> float:
+    """pycocotools' AP of one class at one threshold (``accumulate``'s arithmetic, step by step)."""
+    tp = np.cumsum(curve.tp).astype(float)
+    fp = np.cumsum(~curve.tp).astype(float)
+    rc = tp / curve.n_truth
+    pr = tp / (fp + tp + np.spacing(1))
+    pr = np.maximum.accumulate(pr[::-1])[::-1] if len(pr) else pr
+    inds = np.searchsorted(rc, COCO_RECALLS, side="left")
+    q = np.zeros(len(COCO_RECALLS))
+    ok = inds < len(pr)
+    q[ok] = pr[inds[ok]]
+    return float(q.mean())
+
+
+def _mean(values: list[float | None]) -> float | None:
+    valid = [v for v in values if v is not None]
+    return float(np.mean(valid)) if valid else None
+
+
 def match_class(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray],
                 iou_threshold: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Scores and TP flags of one class's detections over all images, and its ground-truth count.
+    """Darknet matching of one class given as (N, 5) ``x0, y0, x1, y1, score`` and (M, 4) boxes per image.
 
-    Args:
-        detections: per image, (N, 5) ``x0, y0, x1, y1, score``.
-        truths: per image, (M, 4) corner boxes.
+    Returns the scores best first, their TP flags and the ground-truth count.
     """
-    scores, best_of = [], []
-    n_truth = 0
-    for det, gt in zip(detections, truths):
-        n_truth += len(gt)
-        if not len(det):
-            continue
-        scores.append(det[:, 4])
-        if len(gt):
-            iou = iou_matrix(det[:, :4], gt)
-            best = iou.argmax(1)
-            ok = iou[np.arange(len(det)), best] > iou_threshold
-            best_of.append(np.where(ok, best + n_truth - len(gt), -1))
-        else:
-            best_of.append(np.full(len(det), -1))
-    if not scores:
-        return np.zeros(0), np.zeros(0, bool), n_truth
-    scores = np.concatenate(scores)
-    best_of = np.concatenate(best_of)
-    order = np.argsort(-scores, kind="stable")
-    taken = np.zeros(n_truth, bool)
-    tp = np.zeros(len(order), bool)
-    for rank, d in enumerate(order):
-        t = best_of[d]
-        if t >= 0 and not taken[t]:
-            taken[t] = True
-            tp[rank] = True
-    return scores[order], tp, n_truth
+    dets = [np.concatenate([d, np.zeros((len(d), 1))], 1) if len(d) else np.zeros((0, 6)) for d in detections]
+    gts = [np.concatenate([np.zeros((len(g), 1)), g], 1) if len(g) else np.zeros((0, 5)) for g in truths]
+    c = match(dets, gts, 0, (iou_threshold,))[0]
+    return c.scores, c.tp, c.n_truth
 
 
 def mean_ap(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], num_classes: int,
             iou_threshold: float = 0.5) -> tuple[float, list[float | None]]:
-    """Darknet mAP and per-class AP (None for a class without ground truth).
-
-    Args:
-        detections: per image, (N, 6) ``x0, y0, x1, y1, score, class``.
-        truths: per image, (M, 5) ``class, x0, y0, x1, y1``.
-    """
+    """Darknet's mAP (all-point, darknet matching) and the per-class AP (None without ground truth)."""
     aps: list[float | None] = []
     for c in range(num_classes):
-        det_c = [d[d[:, 5] == c, :5] for d in detections]
-        gt_c = [g[g[:, 0] == c, 1:5] for g in truths]
-        _, tp, n_truth = match_class(det_c, gt_c, iou_threshold)
-        if n_truth == 0:
+        curve = match(detections, truths, c, (iou_threshold,))[0]
+        if curve.n_truth == 0:
             aps.append(None)
             continue
-        ctp = np.cumsum(tp)
-        recall = ctp / n_truth
-        precision = ctp / np.arange(1, len(tp) + 1)
-        aps.append(all_point_ap(recall, precision) if len(tp) else 0.0)
-    valid = [a for a in aps if a is not None]
-    return (float(np.mean(valid)) if valid else 0.0), aps
+        aps.append(all_point_ap(*curve.recall_precision()) if len(curve.tp) else 0.0)
+    m = _mean(aps)
+    return (m if m is not None else 0.0), aps
+
+
+def summary(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], num_classes: int,
+            iou: float = 0.5, ignored: Sequence[np.ndarray] | None = None) -> dict:
+    """Every number of a report: darknet AP (all-point) and VOC 11-point at ``iou``; COCO AP at ``iou``,
+    0.75 and 0.5:0.95; per class; and the counts."""
+    per_class = []
+    for c in range(num_classes):
+        dk = match(detections, truths, c, (iou,), "darknet", None, ignored)[0]
+        thresholds = sorted({float(iou), *COCO_IOUS.tolist()})
+        coco = match(detections, truths, c, thresholds, "coco", 100, ignored)
+        by_t = dict(zip(thresholds, coco))
+        has = dk.n_truth > 0
+        rec, prec = dk.recall_precision()
+        entry = {
+            "class": c, "ground_truth": dk.n_truth, "detections": len(dk.tp), "true_positives": int(dk.tp.sum()),
+            "ap_darknet": (all_point_ap(rec, prec) if len(dk.tp) else 0.0) if has else None,
+            "ap_voc11": (voc11_ap(rec, prec) if len(dk.tp) else 0.0) if has else None,
+            "ap_coco": coco101_ap(by_t[float(iou)]) if has else None,
+            "ap75_coco": coco101_ap(by_t[float(COCO_IOUS[5])]) if has else None,
+            "ap_coco_50_95": float(np.mean([coco101_ap(by_t[float(t)]) for t in COCO_IOUS])) if has else None,
+            "recall": float(rec[-1]) if has and len(rec) else (0.0 if has else None),
+        }
+        per_class.append(entry)
+    keys = ("ap_darknet", "ap_voc11", "ap_coco", "ap75_coco", "ap_coco_50_95")
+    out = {f"m{k}": _mean([p[k] for p in per_class]) for k in keys}
+    out.update(images=len(truths), ground_truth=sum(p["ground_truth"] for p in per_class),
+               detections=sum(p["detections"] for p in per_class), per_class=per_class)
+    return out

@@ -41,7 +41,7 @@ def predict(model: GaussianYOLOv3, data: DetectionDataset, batch: int = 8, conf:
             images = images.to(device, non_blocking=True)
             with autocast(device, amp):
                 outputs = model(images)
-            rows = decode(outputs, model.anchors, images.shape[-2:], model.num_classes)
+            rows = decode(outputs, model.anchors, model.num_classes)
             for det, index in zip(postprocess(rows, conf, nms), indices):
                 det = det.float().cpu().numpy().astype(np.float64)
                 lb = data.letterbox(index)

@@ -26,7 +26,7 @@ import csv
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from copy import deepcopy
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,8 +55,9 @@ from fusion_train.predict import autocast, predict
 from fusion_train.weights import is_darknet_file, load_darknet_weights, load_shared_weights
 from torch import nn
 
+from fusion_data.dataset.format import write_atomic
 from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import ConfigError, InputError, StateError
+from fusion_data.errors import ConfigError, FusionError, InputError, StateError
 
 LOG_COLUMNS = ("epoch", "iteration", "lr", "loss", "box", "obj", "cls", "val_map50", "images_per_s", "seconds")
 
@@ -85,9 +86,10 @@ class Schedule:
     each fraction of ``steps``; cosine: from ``lr`` down to ``lr / 100``.
     """
 
-    def __init__(self, cfg: TrainConfig, total_iterations: int) -> None:
+    def __init__(self, cfg: TrainConfig, total_iterations: int, burn_in: int | None = None) -> None:
         self.cfg, self.total = cfg, max(1, total_iterations)
-        self.burn_in = min(cfg.burn_in, self.total // 10)
+        # a resumed run keeps its burn-in: a longer run must not go back into warm-up
+        self.burn_in = min(cfg.burn_in, self.total // 10) if burn_in is None else burn_in
 
     def __call__(self, iteration: int) -> float:
         cfg = self.cfg
@@ -242,10 +244,16 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
     ckpt = None
     if resume:
         ckpt = load_checkpoint(out / "last.pt")
+        missing = [k for k in ("train_config", "optimizer", "schedule", "epoch", "iteration", "rng") if k not in ckpt]
+        if missing:
+            raise InputError(f"{out / 'last.pt'}: cannot resume from it, it lacks {', '.join(missing)}")
         model_cfg = ModelConfig.model_validate(ckpt["model"])
         cfg = TrainConfig.model_validate(ckpt["train_config"])
         if epochs is not None:
             cfg.epochs = epochs
+        if cfg.epochs <= int(ckpt["epoch"]):
+            raise StateError(f"{out}: the run has trained {ckpt['epoch']} of {cfg.epochs} epochs; nothing to resume "
+                             f"(give a larger --epochs to train longer)")
         modality = ckpt["modality"]
     elif (out / "last.pt").exists():
         raise StateError(f"{out}: already holds a run (last.pt); continue it with --resume {out}, or choose "
@@ -260,6 +268,8 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
             raise StateError(f"{dataset}: not the dataset run {out} was trained on (fingerprint differs)")
     train_rows = read_split(ds, "train")
     val_rows = ds.select(split="val")
+    for row in (*train_rows, *val_rows):  # bad label files fail now, not after an epoch
+        ds.boxes(row)
     if not val_rows and dinfo.main:
         notes.append("no val split: no validation; best.pt is the last epoch")
 
@@ -287,7 +297,9 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
         notes.append(_load_initial(model, Path(weights), modality))
     n_params = count_parameters(model)
 
-    per_rank = max(1, cfg.batch // dinfo.world)
+    if cfg.batch % dinfo.world:
+        raise ConfigError(f"batch {cfg.batch} does not divide over {dinfo.world} processes")
+    per_rank = cfg.batch // dinfo.world
     workers = _auto_workers(cfg, dev, dinfo.world)
     train_data = DetectionDataset(ds, train_rows, modality, norm, cfg.imgsz, cfg.augment, seed=cfg.seed)
     val_data = DetectionDataset(ds, val_rows, modality, norm, cfg.imgsz, None)
@@ -301,7 +313,8 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
                                          persistent_workers=workers > 0, drop_last=False,
                                          prefetch_factor=4 if workers > 0 else None)
     steps_per_epoch = len(loader)
-    schedule = Schedule(cfg, cfg.epochs * steps_per_epoch)
+    schedule = Schedule(cfg, cfg.epochs * steps_per_epoch,
+                        int(ckpt["schedule"]["burn_in"]) if ckpt is not None else None)
     use_amp = cfg.amp == "on" or (cfg.amp == "auto" and dev.type == "cuda")
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp and dev.type == "cuda"
                                   and not torch.cuda.is_bf16_supported())
@@ -330,10 +343,10 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
     writer = None
     if dinfo.main:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.yaml").write_text(yaml.safe_dump(
+        write_atomic(out / "config.yaml", yaml.safe_dump(
             {"modality": modality, "dataset": _dataset_identity(ds), "model": model_cfg.model_dump(mode="json"),
              "train": cfg.model_dump(mode="json"), "normalization": norm.to_dict(), "device": str(dev),
-             "world_size": dinfo.world}, sort_keys=False), encoding="utf-8")
+             "world_size": dinfo.world}, sort_keys=False).encode())
         if tensorboard:
             writer = _summary_writer()(str(out / "tb"))
         say(f"training {model_cfg.name} ({n_params:,} parameters, {modality}: "
@@ -362,7 +375,7 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
             bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="batch",
                        leave=False, dynamic_ncols=True)
             batches = bar
-        for images, targets, _ in batches:
+        for images, targets, _ in _unwrap_worker_errors(batches):
             lr = schedule(iteration)
             for g in optimizer.param_groups:
                 g["lr"] = lr
@@ -422,10 +435,12 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
                      "schedule": {"iteration": iteration, "total": schedule.total, "burn_in": schedule.burn_in},
                      "epoch": epoch + 1, "iteration": iteration, "rng": rng_state(), "best_metric": best,
                      "val_map50": val}
-            save_checkpoint(out / "last.pt", state)
+            # best, log, then last: a kill between them leaves a last.pt whose epoch is fully recorded, and
+            # resuming from the previous last.pt redoes this epoch with its best and its log row
             if improved or not val_rows:
                 save_checkpoint(out / "best.pt", state)
             _write_log(out / "log.csv", history)
+            save_checkpoint(out / "last.pt", state)
             if writer is not None:
                 for k in ("loss", "box", "obj", "cls"):
                     writer.add_scalar(f"train/{k}", float(row[k]), epoch + 1)
@@ -457,6 +472,26 @@ def validate(model: GaussianYOLOv3, data: DetectionDataset, cfg: TrainConfig, am
     return mean_ap(dets, truths, len(data.ds.classes), 0.5)[0]
 
 
+def _unwrap_worker_errors(batches: Iterable) -> Iterator:
+    """The loader's batches; an error of ours raised in a loader process comes back as its one line.
+
+    (torch re-raises it in the main process with the worker's whole traceback in the message.)
+    """
+    it = iter(batches)
+    while True:
+        try:
+            batch = next(it)
+        except StopIteration:
+            return
+        except FusionError as err:
+            text = str(err)
+            if "Original Traceback" not in text:
+                raise
+            last = text.strip().splitlines()[-1]
+            raise type(err)(last.split(": ", 1)[1] if ": " in last else last) from None
+        yield batch
+
+
 def _summary_writer() -> type:
     try:
         from torch.utils.tensorboard import SummaryWriter
@@ -471,6 +506,7 @@ def _load_initial(model: GaussianYOLOv3, path: Path, modality: str) -> str:
         n = load_darknet_weights(model, path, modality)
         return f"weights: {n} darknet layers from {path}"
     src = load_checkpoint(path)
-    copied, skipped = load_shared_weights(model, src["state_dict"], src["modality"], modality)
+    weights = src["ema"] if src.get("ema") is not None else src["state_dict"]  # the weights that were scored
+    copied, skipped = load_shared_weights(model, weights, src["modality"], modality)
     return (f"weights: {copied} tensors from {path} ({src['modality']} -> {modality})"
             + (f", {len(skipped)} left at initialisation" if skipped else ""))

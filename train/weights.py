@@ -8,7 +8,9 @@ gamma ("scales"), running mean, running variance, then the kernel
 (out, in, k, k); one without stores its bias, then the kernel. The modules of
 :class:`~fusion_train.model.GaussianYOLOv3` are ordered exactly as the
 layers of ``yolov3.cfg``, so a file fills them in order until it ends; a
-file of the backbone only (``conv.74``) fills the 52 backbone convolutions.
+file of the backbone only (``conv.74``) fills the 52 backbone convolutions,
+and a whole standard YOLOv3 file (``yolov3.weights``, 255 outputs per head)
+everything but the three output convolutions.
 
 Input channels (one rule for both sources). Darknet files were trained on
 RGB. For a ``fused`` model, the first layer's RGB filters are copied and each
@@ -69,6 +71,10 @@ def adapt_first_conv(weight: torch.Tensor, src: str, dst: str) -> torch.Tensor:
 def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str) -> int:
     """Fill the model's layers from a darknet weight file (trained on RGB); returns the layers filled.
 
+    A file of the whole network whose heads have another size (standard
+    YOLOv3's ``yolov3.weights``: 255 outputs per head) fills every layer but
+    the three output convolutions, which keep their initialisation.
+
     Raises:
         InputError: not a darknet file, or its layer sizes do not fit this
             model (another width, class count or architecture).
@@ -87,11 +93,15 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
     values = np.frombuffer(body, np.float32)
     pos = 0
     layers = darknet_layers(model)
+    head_channels = _file_head_channels(layers, len(values))
     filled = 0
     for i, (conv, bn) in enumerate(layers):
         if pos == len(values):
             break
         out_c, in_c, kh, kw = conv.weight.shape
+        if bn is None and head_channels is not None and head_channels != out_c:
+            pos += head_channels * (in_c * kh * kw + 1)  # an output layer of another class count: left as it is
+            continue
         file_in = 3 if i == 0 else in_c
         need = out_c * (4 if bn is not None else 1) + out_c * file_in * kh * kw
         if pos + need > len(values):
@@ -114,6 +124,27 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
         raise InputError(f"{path}: {len(values) - pos} values left after the model's {len(layers)} layers: "
                          f"the file is of a larger architecture")
     return filled
+
+
+def _file_head_channels(layers: list[tuple[nn.Conv2d, nn.BatchNorm2d | None]], n_values: int) -> int | None:
+    """Output channels per head of a whole-network file whose heads differ from ours, else None.
+
+    A complete file holds every layer; if everything but the three output
+    convolutions fits and the rest divides into three heads of one size (e.g.
+    standard YOLOv3's 255 = 3 x (5 + 80)), that size is returned.
+    """
+    fixed = per_channel = ours = 0
+    for i, (conv, bn) in enumerate(layers):
+        out_c, in_c, kh, kw = conv.weight.shape
+        if bn is None:
+            per_channel += in_c * kh * kw + 1
+            ours += out_c * (in_c * kh * kw + 1)
+        else:
+            fixed += out_c * 4 + out_c * (3 if i == 0 else in_c) * kh * kw
+    rest = n_values - fixed
+    if rest <= 0 or rest == ours or rest % per_channel:
+        return None
+    return rest // per_channel
 
 
 def _take(values: np.ndarray, pos: int, n: int) -> torch.Tensor:

@@ -1,0 +1,213 @@
+"""``fusion eval``: a detector on a dataset split, AP per row of Table III, and the files that show it.
+
+For one model file (checkpoint, ONNX or TorchScript) and one dataset split:
+inference in batches with the model's own modality, normalisation and input
+size (letterboxed as in training), every detection kept with its sigmas
+above ``conf`` after NMS; then per row of Table III (GL, LL, CD, SUM,
+GL-D+SUM; see :mod:`fusion_eval.rows`) and per class: darknet's AP
+(all-point, the headline), VOC 11-point AP, and COCO's AP50, AP75 and
+AP50:95 (101 points), with the counts.
+
+Written to the output folder:
+
+- ``results.json``: every number, thresholds, counts, the model's and the
+  dataset's identity (format ``fusion-eval-results``, version 1);
+- ``detections.coco.json`` (COCO results, with each detection's sigmas) and
+  ``ground_truth.coco.json`` (COCO annotations of the same images), for
+  other tools; boxes in COCO's pixel convention (left edge x = 0);
+- ``pr/<row>.png``: precision-recall curves;
+- ``examples/``: per subset the best and the worst images (fewest and most
+  errors at score 0.25), with ground truth and detections drawn.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from fusion_eval.plots import annotate, pr_curve_png
+from fusion_eval.results import write_results
+from fusion_eval.rows import rows_for
+from fusion_eval.runner import Runner, load_runner
+from fusion_train.data import DetectionDataset, load_raw
+from fusion_train.decode import postprocess
+from fusion_train.metrics import all_point_ap, match, summary
+from fusion_train.predict import truths as read_truths
+
+from fusion_data.dataset.format import write_atomic, write_png
+from fusion_data.dataset.reader import Dataset
+from fusion_data.errors import InputError
+
+EXAMPLE_THRESHOLD = 0.25
+
+
+@dataclass
+class EvalSettings:
+    """Thresholds and selection of one evaluation."""
+
+    split: str = "test"
+    subsets: tuple[str, ...] = ("GL", "LL", "CD", "GL-D")
+    iou: float = 0.5
+    conf: float = 0.005
+    nms: float = 0.45
+    batch: int = 8
+    examples: int = 2
+
+
+def check_compatible(runner: Runner, ds: Dataset) -> None:
+    """A model whose channels the dataset lacks, or whose classes differ, is refused."""
+    have = list(ds.meta.get("channels", []))
+    missing = [c for c in runner.channels if c not in have]
+    if missing:
+        raise InputError(f"{runner.path}: a {runner.modality} model needs channels {','.join(runner.channels)}; "
+                         f"{ds.root} has {','.join(have) or 'none'}")
+    if list(runner.classes) != list(ds.classes):
+        raise InputError(f"{runner.path}: classes {runner.classes} differ from {ds.root}'s {ds.classes}")
+
+
+def dataset_identity(ds: Dataset, split: str) -> dict:
+    """Path, fingerprint, split and the build settings that label a Table III column."""
+    build = ds.meta.get("build", {}) or {}
+    return {"path": str(ds.root.resolve()), "name": ds.root.name, "fingerprint": ds.meta.get("fingerprint"),
+            "split": split, "method": build.get("method"), "gamma": build.get("gamma"),
+            "kernel": build.get("kernel"), "k": build.get("k"), "classes": ds.classes}
+
+
+def run_inference(runner: Runner, data: DetectionDataset, settings: EvalSettings,
+                  progress: bool = False) -> list[np.ndarray]:
+    """Detections (N, 10) per sample in dataset pixels (edge coordinates), in the order of ``data.rows``."""
+    loader = torch.utils.data.DataLoader(data, batch_size=settings.batch, shuffle=False, num_workers=0,
+                                         collate_fn=lambda b: (torch.stack([x[0] for x in b]), [x[2] for x in b]))
+    if progress:
+        from tqdm import tqdm
+
+        loader = tqdm(loader, desc=f"eval {runner.path.name}", unit="batch", leave=False, dynamic_ncols=True)
+    out: list[np.ndarray] = [np.zeros((0, 10))] * len(data)
+    for images, indices in loader:
+        rows = runner.decoded(images.to(runner.device))
+        for det, index in zip(postprocess(rows, settings.conf, settings.nms), indices):
+            det = det.float().cpu().numpy().astype(np.float64)
+            det[:, :4] = data.letterbox(index).to_image(det[:, :4])
+            out[index] = det
+    return out
+
+
+def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out: str | Path,
+             device: str = "cpu", progress: bool = False, runner: Runner | None = None,
+             say: Callable[[str], None] | None = None) -> dict:
+    """Evaluate one model file on a dataset split and write the results folder; returns the results dict.
+
+    Raises:
+        InputError: unreadable model or dataset, an incompatible model, or a split without samples.
+    """
+    t0 = time.perf_counter()
+    runner = runner or load_runner(model, device)
+    ds = Dataset(dataset)
+    check_compatible(runner, ds)
+    rows = ds.select(split=settings.split, subsets=list(settings.subsets))
+    if not rows:
+        have = sorted({(r.split, r.subset) for r in ds.rows})
+        raise InputError(f"{ds.root}: no samples in split {settings.split!r} of subsets "
+                         f"{','.join(settings.subsets)} (the dataset has: "
+                         f"{', '.join(f'{sp}/{su}' for sp, su in have) or 'nothing'})")
+    data = DetectionDataset(ds, rows, runner.modality, runner.normalization, runner.imgsz, None)
+    dets = run_inference(runner, data, settings, progress)
+    truths = [read_truths(data, i) for i in range(len(rows))]
+    subset_of = np.array([r.subset for r in rows])
+    present = set(subset_of.tolist())
+    n_classes = len(ds.classes)
+    out = Path(out)
+    (out / "pr").mkdir(parents=True, exist_ok=True)
+    table = {}
+    for name, subsets in rows_for(present).items():
+        idx = np.nonzero(np.isin(subset_of, subsets))[0]
+        d = [dets[i][:, :6] for i in idx]
+        g = [truths[i] for i in idx]
+        s = summary(d, g, n_classes, settings.iou)
+        s["subsets"] = list(subsets)
+        table[name] = s
+        curves = []
+        for c in range(n_classes):
+            curve = match(d, g, c, (settings.iou,))[0]
+            rec, prec = curve.recall_precision() if curve.n_truth else (np.zeros(0), np.zeros(0))
+            ap = all_point_ap(rec, prec) if curve.n_truth and len(rec) else (0.0 if curve.n_truth else None)
+            curves.append((ds.classes[c], rec, prec, ap))
+        pr_curve_png(out / "pr" / f"{name}.png", curves, f"{runner.path.name}: {name} (IoU {settings.iou:g})")
+    results = {
+        "model": runner.identity(), "dataset": dataset_identity(ds, settings.split),
+        "thresholds": {"iou": settings.iou, "conf": settings.conf, "nms": settings.nms, "coco_max_dets": 100},
+        "counts": {s: int((subset_of == s).sum()) for s in sorted(present)},
+        "rows": table, "seconds": time.perf_counter() - t0, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    _write_coco(out, ds, rows, dets, truths)
+    _write_examples(out / "examples", ds, data, dets, truths, subset_of, settings.examples)
+    write_results(out / "results.json", results)
+    if say is not None:
+        say(format_rows(results))
+    return results
+
+
+def format_rows(results: dict) -> str:
+    """The rows of one results dict as a small Markdown table (AP in percent)."""
+    title = (f"{results['model']['name']} ({results['model']['modality']}) on {results['dataset']['name']} "
+             f"{results['dataset']['split']}, IoU {results['thresholds']['iou']:g}")
+    lines = [title,
+             "| row | images | targets | detections | AP50 darknet | AP50 COCO | AP50:95 COCO |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in results["rows"].items():
+        def pct(v: float | None) -> str:
+            return "-" if v is None else f"{100 * v:.2f}"
+        lines.append(f"| {name} | {r['images']} | {r['ground_truth']} | {r['detections']} | {pct(r['map_darknet'])} "
+                     f"| {pct(r['map_coco'])} | {pct(r['map_coco_50_95'])} |")
+    return "\n".join(lines)
+
+
+def _write_coco(out: Path, ds: Dataset, rows: list, dets: list[np.ndarray], truths: list[np.ndarray]) -> None:
+    import json
+
+    images = [{"id": i + 1, "file_name": r.rgb, "sample_id": r.id, "subset": r.subset, "width": ds.width,
+               "height": ds.height} for i, r in enumerate(rows)]
+    categories = [{"id": c + 1, "name": n} for c, n in enumerate(ds.classes)]
+    anns, k = [], 1
+    for i, g in enumerate(truths):
+        for c, x0, y0, x1, y1 in g:
+            anns.append({"id": k, "image_id": i + 1, "category_id": int(c) + 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+                         "area": (x1 - x0) * (y1 - y0), "iscrowd": 0})
+            k += 1
+    write_atomic(out / "ground_truth.coco.json",
+                 json.dumps({"images": images, "annotations": anns, "categories": categories}).encode())
+    res = [{"image_id": i + 1, "category_id": int(c) + 1, "bbox": [x0, y0, x1 - x0, y1 - y0], "score": s,
+            "sigmas": [sx, sy, sw, sh]}
+           for i, d in enumerate(dets) for x0, y0, x1, y1, s, c, sx, sy, sw, sh in d.tolist()]
+    write_atomic(out / "detections.coco.json", json.dumps(res).encode())
+
+
+def _errors(det: np.ndarray, truth: np.ndarray) -> int:
+    """Missed boxes plus false detections at the example threshold (IoU 0.5, same class)."""
+    d = det[det[:, 4] >= EXAMPLE_THRESHOLD]
+    if not len(truth):
+        return len(d)
+    if not len(d):
+        return len(truth)
+    dets = [np.column_stack([d[:, :5], d[:, 5]])]
+    tp = sum(int(match(dets, [truth], c, (0.5,))[0].tp.sum()) for c in np.unique(truth[:, 0]).astype(int))
+    return (len(truth) - tp) + (len(d) - tp)
+
+
+def _write_examples(folder: Path, ds: Dataset, data: DetectionDataset, dets: list[np.ndarray],
+                    truths: list[np.ndarray], subset_of: np.ndarray, n: int) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for subset in sorted(set(subset_of.tolist())):
+        idx = np.nonzero(subset_of == subset)[0]
+        errors = np.array([_errors(dets[i], truths[i]) for i in idx])
+        order = idx[np.argsort(errors, kind="stable")]
+        picks = [("best", i) for i in order[:n]] + [("worst", i) for i in order[::-1][:n] if i not in order[:n]]
+        for kind, i in picks:
+            bgr, _, _ = load_raw(ds, data.rows[i])
+            caption = f"{subset} {kind}: {data.rows[i].id} ({_errors(dets[i], truths[i])} errors at score 0.25)"
+            img = annotate(bgr, truths[i], dets[i], ds.classes, EXAMPLE_THRESHOLD, caption)
+            write_png(folder / f"{subset}_{kind}_{data.rows[i].id}.png", img)

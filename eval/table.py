@@ -1,0 +1,84 @@
+"""Table III from several results files: rows GL, LL, CD, SUM, GL-D+SUM; one column per model.
+
+Columns are labelled from the model's modality and its dataset's build:
+``vision-only`` (rgb), ``LiDAR-only`` (xyz), and ``fused (smooth)``,
+``fused (gamma=0.1)`` ... for fused models, from the build's up-sampling
+method (``reordered`` is the paper's "smooth"; ``discretized`` is labelled by
+its gamma; ``original`` by its name). Columns are ordered as in the paper:
+vision-only, LiDAR-only, then the fused columns. Cells are mAP-50 in percent
+(darknet's all-point AP, the paper's metric).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from fusion_eval.rows import ROWS
+
+_ORDER = {"rgb": 0, "xyz": 1, "fused": 2}
+
+
+def column_label(results: dict) -> str:
+    """The Table III column of one results dict."""
+    modality = results["model"]["modality"]
+    if modality == "rgb":
+        return "vision-only"
+    if modality == "xyz":
+        return "LiDAR-only"
+    method, gamma = results["dataset"].get("method"), results["dataset"].get("gamma")
+    if method == "reordered":
+        return "fused (smooth)"
+    if method == "discretized":
+        return f"fused (gamma={gamma:g})" if gamma is not None else "fused (discretized)"
+    return f"fused ({method})" if method else "fused"
+
+
+def table(results: Sequence[dict], metric: str = "map_darknet") -> tuple[list[str], list[str], list[list[str]]]:
+    """(column labels, row names, cells) with the paper's column order; a label seen twice gets the model name."""
+    ordered = sorted(results, key=lambda r: (_ORDER.get(r["model"]["modality"], 3), column_label(r)))
+    labels = [column_label(r) for r in ordered]
+    labels = [f"{lab} [{r['model']['name']}]" if labels.count(lab) > 1 else lab for lab, r in zip(labels, ordered)]
+    names = [n for n in ROWS if any(n in r["rows"] for r in ordered)]
+    cells = []
+    for n in names:
+        row = []
+        for r in ordered:
+            v = r["rows"].get(n, {}).get(metric)
+            row.append("-" if v is None else f"{100 * v:.2f}")
+        cells.append(row)
+    return labels, names, cells
+
+
+def to_markdown(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
+    """Markdown table."""
+    lines = ["| test subset | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    lines += [f"| {n} | " + " | ".join(c) + " |" for n, c in zip(names, cells)]
+    return "\n".join(lines)
+
+
+def to_csv(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
+    """CSV with a header row."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["test subset", *labels])
+    w.writerows([n, *c] for n, c in zip(names, cells))
+    return buf.getvalue()
+
+
+def to_latex(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
+    """A LaTeX tabular (booktabs), the best value of each row in bold."""
+    def esc(s: str) -> str:
+        return s.replace("_", r"\_").replace("%", r"\%").replace("gamma=", r"$\gamma$=")
+
+    lines = [r"\begin{tabular}{l" + "c" * len(labels) + "}", r"\toprule",
+             "Test subset & " + " & ".join(esc(lab) for lab in labels) + r" \\", r"\midrule"]
+    for n, row in zip(names, cells):
+        values = [float(v) for v in row if v != "-"]
+        best = max(values) if values else None
+        out = [rf"\textbf{{{v}}}" if v != "-" and float(v) == best else v for v in row]
+        lines.append(f"{esc(n)} & " + " & ".join(out) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines)
