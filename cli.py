@@ -337,10 +337,11 @@ def eval_(
 ) -> None:
     """AP per row of the paper's Table III (GL, LL, CD, SUM, GL-D+SUM) for each model; with several models,
     Table III itself."""
-    from fusion_data.errors import ConfigError
     from fusion_eval.evaluate import EvalSettings, evaluate
     from fusion_eval.table import table, to_csv, to_latex, to_markdown
     from fusion_train.trainer import resolve_device
+
+    from fusion_data.errors import ConfigError
 
     chosen = tuple(s.strip() for s in subsets.split(",") if s.strip())
     unknown = [s for s in chosen if s not in ("GL", "LL", "CD", "GL-D")]
@@ -542,21 +543,26 @@ def bench_model(
     repeats: int = typer.Option(5, "--repeats", min=1, help="Timed forward passes (medians are reported)."),
     threads: int = typer.Option(2, "--threads", min=1, help="Torch threads."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    onnx: bool = typer.Option(True, "--onnx/--no-onnx", help="Also the exported model in ONNX Runtime (CPU)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
-    """Forward latency per modality, fp32 and bf16 autocast, next to the paper's 322.58 ms on a Xavier NX."""
+    """Forward latency per modality, fp32 and bf16 autocast (and ONNX Runtime), next to the paper's 322.58 ms on a
+    Xavier NX."""
     import dataclasses
     import json
 
-    from fusion_data.config import load_model, resolve_preset
-    from fusion_train.benchmark import format_latency_table, model_latency
+    from fusion_train.benchmark import format_latency_table, model_latency, onnx_latency
     from fusion_train.config import ModelConfig
     from fusion_train.trainer import resolve_device
+
+    from fusion_data.config import load_model, resolve_preset
 
     _threads(threads)
     cfg = load_model(ModelConfig, resolve_preset("model", model))
     rows = model_latency(cfg, _imgsz(imgsz), tuple(modalities.split(",")), repeats=repeats,
                          device=resolve_device(device))
+    if onnx:
+        rows += [onnx_latency(cfg, _imgsz(imgsz), m, repeats=repeats, threads=threads) for m in modalities.split(",")]
     if as_json:
         typer.echo(json.dumps({"meta": {"threads": threads, "repeats": repeats, "device": device},
                                "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
@@ -584,11 +590,12 @@ def bench_train(
     import json
     import tempfile
 
-    from fusion_data.config import load_model, resolve_preset
-    from fusion_data.errors import InputError
     from fusion_train.benchmark import format_throughput_table, loader_throughput, train_throughput
     from fusion_train.config import ModelConfig
     from fusion_train.trainer import resolve_device
+
+    from fusion_data.config import load_model, resolve_preset
+    from fusion_data.errors import InputError
 
     _threads(threads)
     size = _imgsz(imgsz)
@@ -621,6 +628,34 @@ def bench_train(
     typer.echo(f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
                f"median of {steps}; loader: augmented training batches from {dataset.name if dataset else '-'}")
     typer.echo(format_throughput_table(rows))
+
+
+@bench.command("eval")
+def bench_eval(
+    images: int = typer.Option(5000, "--images", min=1, help="Synthetic images."),
+    per_image: int = typer.Option(20, "--per-image", min=1, help="Detections per image."),
+    repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs of each of ours (medians)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """AP computation time against pycocotools on the same synthetic detections."""
+    import dataclasses
+    import json
+
+    from fusion_eval.benchmark import format_metric_table, run_metric_bench
+
+    from fusion_data.errors import ConfigError
+
+    try:
+        import pycocotools  # noqa: F401
+    except ImportError:
+        raise ConfigError("bench eval compares with pycocotools: pip install pycocotools") from None
+    rows = run_metric_bench(images, per_image, repeats)
+    if as_json:
+        typer.echo(json.dumps({"meta": {"images": images, "per_image": per_image, "repeats": repeats},
+                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        return
+    typer.echo(f"{images} images, {per_image} detections each, one class; median of {repeats} (pycocotools once)")
+    typer.echo(format_metric_table(rows))
 
 
 def main() -> None:

@@ -28,14 +28,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from fusion_eval.plots import annotate, pr_curve_png
 from fusion_eval.results import write_results
 from fusion_eval.rows import rows_for
 from fusion_eval.runner import Runner, load_runner
 from fusion_train.data import DetectionDataset, load_raw
-from fusion_train.decode import postprocess
 from fusion_train.metrics import all_point_ap, match, summary
+from fusion_train.predict import predict
 from fusion_train.predict import truths as read_truths
 
 from fusion_data.dataset.format import write_atomic, write_png
@@ -77,25 +76,6 @@ def dataset_identity(ds: Dataset, split: str) -> dict:
             "kernel": build.get("kernel"), "k": build.get("k"), "classes": ds.classes}
 
 
-def run_inference(runner: Runner, data: DetectionDataset, settings: EvalSettings,
-                  progress: bool = False) -> list[np.ndarray]:
-    """Detections (N, 10) per sample in dataset pixels (edge coordinates), in the order of ``data.rows``."""
-    loader = torch.utils.data.DataLoader(data, batch_size=settings.batch, shuffle=False, num_workers=0,
-                                         collate_fn=lambda b: (torch.stack([x[0] for x in b]), [x[2] for x in b]))
-    if progress:
-        from tqdm import tqdm
-
-        loader = tqdm(loader, desc=f"eval {runner.path.name}", unit="batch", leave=False, dynamic_ncols=True)
-    out: list[np.ndarray] = [np.zeros((0, 10))] * len(data)
-    for images, indices in loader:
-        rows = runner.decoded(images.to(runner.device))
-        for det, index in zip(postprocess(rows, settings.conf, settings.nms), indices):
-            det = det.float().cpu().numpy().astype(np.float64)
-            det[:, :4] = data.letterbox(index).to_image(det[:, :4])
-            out[index] = det
-    return out
-
-
 def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out: str | Path,
              device: str = "cpu", progress: bool = False, runner: Runner | None = None,
              say: Callable[[str], None] | None = None) -> dict:
@@ -115,21 +95,19 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
                          f"{','.join(settings.subsets)} (the dataset has: "
                          f"{', '.join(f'{sp}/{su}' for sp, su in have) or 'nothing'})")
     data = DetectionDataset(ds, rows, runner.modality, runner.normalization, runner.imgsz, None)
-    dets = run_inference(runner, data, settings, progress)
+    dets = [det for _, det in predict(runner.decoded, data, settings.batch, settings.conf, settings.nms,
+                                      progress=f"eval {runner.path.name}" if progress else None)]
     truths = [read_truths(data, i) for i in range(len(rows))]
     subset_of = np.array([r.subset for r in rows])
     present = set(subset_of.tolist())
     n_classes = len(ds.classes)
     out = Path(out)
     (out / "pr").mkdir(parents=True, exist_ok=True)
-    table = {}
+    table = row_summaries(dets, truths, subset_of, n_classes, settings.iou)
     for name, subsets in rows_for(present).items():
         idx = np.nonzero(np.isin(subset_of, subsets))[0]
         d = [dets[i][:, :6] for i in idx]
         g = [truths[i] for i in idx]
-        s = summary(d, g, n_classes, settings.iou)
-        s["subsets"] = list(subsets)
-        table[name] = s
         curves = []
         for c in range(n_classes):
             curve = match(d, g, c, (settings.iou,))[0]
@@ -149,6 +127,24 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
     if say is not None:
         say(format_rows(results))
     return results
+
+
+def row_summaries(dets: list[np.ndarray], truths: list[np.ndarray], subset_of: np.ndarray, n_classes: int,
+                  iou: float = 0.5) -> dict[str, dict]:
+    """Every Table III row computable from the subsets present: the metrics summary of its pooled images.
+
+    Args:
+        dets: per image, (N, >= 6) detections ``x0, y0, x1, y1, score, class, ...``.
+        truths: per image, (M, 5) ground truth.
+        subset_of: per image, its subset (GL, LL, CD or GL-D).
+    """
+    out = {}
+    for name, subsets in rows_for(set(np.asarray(subset_of).tolist())).items():
+        idx = np.nonzero(np.isin(subset_of, subsets))[0]
+        s = summary([dets[i][:, :6] for i in idx], [truths[i] for i in idx], n_classes, iou)
+        s["subsets"] = list(subsets)
+        out[name] = s
+    return out
 
 
 def format_rows(results: dict) -> str:

@@ -20,7 +20,12 @@ from fusion_train.checkpoint import load_checkpoint
 from fusion_train.config import MODALITY_CHANNELS
 from fusion_train.data import Normalization
 from fusion_train.decode import decode
-from fusion_train.export import model_from_checkpoint, read_onnx_metadata, read_torchscript_metadata
+from fusion_train.export import (
+    load_torchscript,
+    model_from_checkpoint,
+    read_onnx_metadata,
+    read_torchscript_metadata,
+)
 from fusion_train.predict import autocast
 
 from fusion_data.errors import InputError
@@ -78,7 +83,7 @@ def load_runner(path: str | Path, device: str = "cpu", amp: bool = False) -> Run
     elif suffix in TORCHSCRIPT_SUFFIXES:
         extra = {"fusion.json": ""}
         try:
-            module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
+            module = load_torchscript(path, dev, extra)
         except Exception as err:  # noqa: BLE001 - torch raises RuntimeError and others for damaged archives
             raise InputError(f"{path}: not a readable TorchScript file (truncated or damaged?): "
                              f"{str(err).strip().splitlines()[0][:200] if str(err).strip() else err!r}") from None

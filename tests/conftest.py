@@ -58,3 +58,38 @@ def small_dataset(tmp_path_factory: pytest.TempPathFactory, recording: Recording
     build_dataset([Entry([gl.path], "GL", "train", name="gl"), Entry([ll.path], "LL", "val", name="ll")],
                   load_rig("bit-mid40-zed2"), BuildConfig(k=10), out)
     return out
+
+
+@pytest.fixture(scope="session")
+def eight_samples(tmp_path_factory: pytest.TempPathFactory, small_dataset: Path) -> Path:
+    """Eight training samples of the small dataset (every third, at least six with a target), no val split."""
+    import csv
+    import shutil
+
+    out = tmp_path_factory.mktemp("datasets") / "eight"
+    shutil.copytree(small_dataset, out)
+    with open(out / "samples.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    keep = [r for r in rows if r["split"] == "train"][::3][:8]
+    with open(out / "samples.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
+    return out
+
+
+@pytest.fixture(scope="session")
+def overfit_run(tmp_path_factory: pytest.TempPathFactory, eight_samples: Path) -> tuple[Path, float]:
+    """A nano fused model trained to overfit the eight samples; its run folder and the CPU seconds it took."""
+    import time
+
+    from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
+    from fusion_train.trainer import train
+
+    cfg = TrainConfig(epochs=40, batch=4, imgsz=(256, 160), optimizer="adam", lr=0.005, burn_in=0,
+                      schedule="cosine", weight_decay=0,
+                      augment=AugmentConfig(hflip=0, scale=0, translate=0, hue=0, saturation=1, exposure=1))
+    run = tmp_path_factory.mktemp("runs") / "overfit"
+    t0 = time.process_time()
+    train(eight_samples, "fused", ModelConfig(name="nano", width=0.125, depth=0.1), cfg, run, say=lambda _: None)
+    return run, time.process_time() - t0

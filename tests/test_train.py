@@ -48,31 +48,19 @@ def _model_of(ckpt: dict) -> torch.nn.Module:
 
 
 @pytest.mark.slow
-def test_nano_model_overfits_a_handful_of_samples(small_dataset: Path, tmp_path: Path) -> None:
+def test_nano_model_overfits_a_handful_of_samples(eight_samples: Path, overfit_run: tuple[Path, float]) -> None:
     """The loop learns: 8 training samples, nano model, under a CPU-minute, mAP-50 > 0.9 on them."""
-    ds = tmp_path / "eight"
-    shutil.copytree(small_dataset, ds)
-    with open(ds / "samples.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    keep = [r for r in rows if r["split"] == "train"][::3][:8]
-    assert sum(int(r["n_boxes"]) for r in keep) >= 6
-    with open(ds / "samples.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
-    cfg = TrainConfig(epochs=40, batch=4, imgsz=(256, 160), optimizer="adam", lr=0.005, burn_in=0,
-                      schedule="cosine", weight_decay=0, augment=NO_AUGMENT)
-    t0 = time.process_time()
-    train(ds, "fused", NANO, cfg, tmp_path / "run", say=_quiet)
-    cpu = time.process_time() - t0
-    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
-    data = Dataset(ds)
+    run, cpu = overfit_run
+    ckpt = load_checkpoint(run / "last.pt")
+    data = Dataset(eight_samples)
     rows = data.select(split="train")
+    assert sum(len(data.boxes(r)) for r in rows) >= 6
+    cfg = TrainConfig.model_validate(ckpt["train_config"])
     m = validate(_model_of(ckpt), DetectionDataset(data, rows, "fused", Normalization.from_dict(ckpt["normalization"]),
                                                    cfg.imgsz), cfg)
     assert m > 0.9, f"mAP-50 {m:.3f} on the training samples"
     assert cpu < 120, f"{cpu:.0f} CPU seconds (both cores) for the overfitting run"
-    losses = [float(r["loss"]) for r in _log(tmp_path / "run")]
+    losses = [float(r["loss"]) for r in _log(run)]
     assert losses[-1] < 0.25 * losses[0]
 
 

@@ -92,6 +92,34 @@ def model_latency(model_cfg: ModelConfig, imgsz: tuple[int, int] = (512, 512),
     return rows
 
 
+def onnx_latency(model_cfg: ModelConfig, imgsz: tuple[int, int] = (512, 512), modality: str = "fused",
+                 repeats: int = 5, warmup: int = 3, threads: int = 2) -> LatencyRow:
+    """Batch-1 latency of the model exported by ``fusion export`` (decoding in the graph) in ONNX Runtime."""
+    import tempfile
+
+    import onnxruntime as ort
+    from fusion_train.checkpoint import save_checkpoint
+    from fusion_train.data import Normalization
+    from fusion_train.export import export
+
+    w, h = imgsz
+    model = build_model(model_cfg, modality, 1).eval()
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / "model.pt"
+        save_checkpoint(ckpt, {"model": model_cfg.model_dump(mode="json"), "modality": modality,
+                               "classes": ["target"], "normalization": Normalization().to_dict(),
+                               "anchors": [list(a) for a in model_cfg.anchors], "imgsz": [w, h],
+                               "state_dict": model.state_dict()})
+        path = export(ckpt, "onnx", Path(tmp) / "model.onnx").path
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        x = {"images": torch.rand(1, len(MODALITY_CHANNELS[modality]), h, w).numpy()}
+        times = _timed(lambda: session.run(None, x), repeats, warmup)
+    return LatencyRow(model_cfg.name, modality, "onnxruntime fp32", imgsz, 1000 * statistics.median(times),
+                      1000 * min(times), count_flops(model, h, w) / 1e9, count_parameters(model))
+
+
 def train_throughput(model_cfg: ModelConfig, imgsz: tuple[int, int], batch: int, steps: int = 5, warmup: int = 1,
                      modality: str = "fused", device: str = "cpu", amp: bool = False) -> ThroughputRow:
     """Images per second of full optimizer steps on random inputs (median step time)."""

@@ -184,14 +184,23 @@ def _run_onnx(path: Path, x: np.ndarray) -> list[np.ndarray]:
 
 
 def _export_torchscript(wrapper: nn.Module, example: torch.Tensor, path: Path, meta: dict) -> None:
+    # TorchScript is deprecated in favour of torch.export, but it is what C++ and mobile runtimes load today
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.trace(wrapper, (example,), check_trace=False)
-    torch.jit.save(traced, str(path), _extra_files={"fusion.json": json.dumps(meta)})
+        torch.jit.save(traced, str(path), _extra_files={"fusion.json": json.dumps(meta)})
+
+
+def load_torchscript(path: Path, device: torch.device, extra: dict | None = None) -> torch.jit.ScriptModule:
+    """``torch.jit.load`` without its deprecation warning (see :func:`_export_torchscript`)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.load(str(path), map_location=device, _extra_files=extra if extra is not None else {})
 
 
 def _run_torchscript(path: Path, x: torch.Tensor, device: torch.device) -> list[np.ndarray]:
-    module = torch.jit.load(str(path), map_location=device)
+    module = load_torchscript(path, device)
     with torch.no_grad():
         return [t.float().cpu().numpy() for t in module(x)]
 

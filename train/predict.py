@@ -1,6 +1,6 @@
 """Batched inference over dataset samples: detections in dataset pixels with their sigmas.
 
-Used by validation during training (and by ``fusion eval``). Detections come
+Used by validation during training and by ``fusion eval`` (with any model file's runner). Detections come
 back per sample as (N, 10) numpy arrays with the columns of
 :data:`fusion_train.decode.DETECTION_COLUMNS`, boxes mapped back through the
 letterbox into the dataset image (edge coordinates: the left image edge is
@@ -9,7 +9,7 @@ x = 0), ground truth as (M, 5) ``class, x0, y0, x1, y1`` in the same frame.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
@@ -27,28 +27,40 @@ def autocast(device: torch.device, enabled: bool) -> torch.autocast:
     return torch.autocast(device.type, dtype=dtype, enabled=enabled)
 
 
-@torch.no_grad()
-def predict(model: GaussianYOLOv3, data: DetectionDataset, batch: int = 8, conf: float = 0.005, nms: float = 0.45,
-            amp: bool = False, workers: int = 0) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
-    """Yields ``(index, detections, truths)`` for every sample of ``data`` (which must not augment)."""
+def model_rows(model: GaussianYOLOv3, amp: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The decoded-rows function of a model in eval mode (what :func:`predict` runs)."""
     device = next(model.parameters()).device
+
+    def rows(images: torch.Tensor) -> torch.Tensor:
+        with autocast(device, amp):
+            heads = model(images.to(device, non_blocking=True))
+        return decode(heads, model.anchors, model.num_classes)
+
+    return rows
+
+
+@torch.no_grad()
+def predict(rows_of: Callable[[torch.Tensor], torch.Tensor], data: DetectionDataset, batch: int = 8,
+            conf: float = 0.005, nms: float = 0.45, workers: int = 0,
+            progress: str | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yields ``(index, detections)`` for every sample of ``data`` (which must not augment).
+
+    Args:
+        rows_of: images (B, C, H, W) -> decoded rows (B, N, 9 + C): :func:`model_rows`, or a runner of an
+            exported model.
+        progress: a tqdm bar with this description, or None.
+    """
     loader = torch.utils.data.DataLoader(data, batch_size=batch, shuffle=False, num_workers=workers,
-                                         collate_fn=_collate_eval, pin_memory=device.type == "cuda")
-    was_training = model.training
-    model.eval()
-    try:
-        for images, _targets, indices in loader:
-            images = images.to(device, non_blocking=True)
-            with autocast(device, amp):
-                outputs = model(images)
-            rows = decode(outputs, model.anchors, model.num_classes)
-            for det, index in zip(postprocess(rows, conf, nms), indices):
-                det = det.float().cpu().numpy().astype(np.float64)
-                lb = data.letterbox(index)
-                det[:, :4] = lb.to_image(det[:, :4])
-                yield index, det, truths(data, index)
-    finally:
-        model.train(was_training)
+                                         collate_fn=_collate_eval)
+    if progress is not None:
+        from tqdm import tqdm
+
+        loader = tqdm(loader, desc=progress, unit="batch", leave=False, dynamic_ncols=True)
+    for images, indices in loader:
+        for det, index in zip(postprocess(rows_of(images), conf, nms), indices):
+            det = det.float().cpu().numpy().astype(np.float64)
+            det[:, :4] = data.letterbox(index).to_image(det[:, :4])
+            yield index, det
 
 
 def truths(data: DetectionDataset, index: int) -> np.ndarray:
@@ -57,5 +69,5 @@ def truths(data: DetectionDataset, index: int) -> np.ndarray:
     return np.array([[b.cls, b.x0 + 0.5, b.y0 + 0.5, b.x1 + 0.5, b.y1 + 0.5] for b in boxes]).reshape(-1, 5)
 
 
-def _collate_eval(batch: list) -> tuple[torch.Tensor, list[torch.Tensor], list[int]]:
-    return torch.stack([b[0] for b in batch]), [b[1] for b in batch], [b[2] for b in batch]
+def _collate_eval(batch: list) -> tuple[torch.Tensor, list[int]]:
+    return torch.stack([b[0] for b in batch]), [b[2] for b in batch]

@@ -51,7 +51,7 @@ from fusion_train.data import (
 from fusion_train.loss import GaussianYoloLoss
 from fusion_train.metrics import mean_ap
 from fusion_train.model import GaussianYOLOv3, build_model, count_parameters
-from fusion_train.predict import autocast, predict
+from fusion_train.predict import autocast, model_rows, predict, truths
 from fusion_train.weights import is_darknet_file, load_darknet_weights, load_shared_weights
 from torch import nn
 
@@ -464,12 +464,14 @@ def train(dataset: str | Path, modality: str, model_cfg: ModelConfig, cfg: Train
 
 def validate(model: GaussianYOLOv3, data: DetectionDataset, cfg: TrainConfig, amp: bool = False) -> float:
     """mAP-50 (darknet all-point) of ``model`` on an evaluation dataset (no augmentation)."""
-    dets, truths = [], []
-    for _, det, truth in predict(model, data, batch=max(1, min(cfg.batch, 16)), conf=cfg.val_conf,
-                                 nms=cfg.val_nms, amp=amp):
-        dets.append(det[:, :6])
-        truths.append(truth)
-    return mean_ap(dets, truths, len(data.ds.classes), 0.5)[0]
+    was_training = model.training
+    model.eval()
+    try:
+        dets = [det[:, :6] for _, det in predict(model_rows(model, amp), data, batch=max(1, min(cfg.batch, 16)),
+                                                 conf=cfg.val_conf, nms=cfg.val_nms)]
+    finally:
+        model.train(was_training)
+    return mean_ap(dets, [truths(data, i) for i in range(len(data))], len(data.ds.classes), 0.5)[0]
 
 
 def _unwrap_worker_errors(batches: Iterable) -> Iterator:

@@ -1,0 +1,155 @@
+"""fusion export: ONNX and TorchScript files that reproduce PyTorch, carry their metadata, and fail loudly."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fusion_data.dataset.reader import Dataset
+from fusion_data.errors import InputError
+from fusion_train.checkpoint import load_checkpoint, save_checkpoint
+from fusion_train.config import ModelConfig
+from fusion_train.data import DetectionDataset, Normalization
+from fusion_train.export import (
+    ExportedDetector,
+    export,
+    load_torchscript,
+    model_from_checkpoint,
+    read_onnx_metadata,
+)
+from fusion_train.model import build_model
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+NANO = ModelConfig(name="nano", width=0.125, depth=0.1)
+
+
+def _checkpoint(path: Path, modality: str, config: ModelConfig = NANO, imgsz=(96, 64)) -> Path:
+    """A checkpoint of a randomly initialised model with trained-looking BN statistics."""
+    torch.manual_seed(3)
+    model = build_model(config, modality, 1)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    scale = [1.0, 1.0, 1.0] if modality == "rgb" else [12.0, 3.0, 1.5]
+    save_checkpoint(path, {"model": config.model_dump(mode="json"), "modality": modality, "classes": ["target"],
+                           "channels": [], "normalization": Normalization(xyz_scale=tuple(scale)).to_dict(),
+                           "anchors": [list(a) for a in config.anchors], "imgsz": list(imgsz),
+                           "state_dict": model.state_dict()})
+    return path
+
+
+def _real_input(dataset: Path, modality: str, imgsz=(96, 64)) -> torch.Tensor:
+    ds = Dataset(dataset)
+    data = DetectionDataset(ds, ds.rows[:2], modality, Normalization(xyz_scale=(12.0, 3.0, 1.5)), imgsz)
+    return torch.stack([data[i][0] for i in range(2)])
+
+
+@pytest.mark.parametrize("modality", ["fused", "xyz"])
+def test_onnx_matches_pytorch_on_random_and_real_inputs(tmp_path: Path, small_dataset: Path, modality: str) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", modality)
+    summary = export(ckpt, "onnx", tmp_path / "m.onnx", dynamic=True)
+    assert summary.max_abs_diff <= 1e-4
+    reference = ExportedDetector(model_from_checkpoint(load_checkpoint(ckpt))).eval()
+    session = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    channels = 6 if modality == "fused" else 3
+    for x in (torch.rand(3, channels, 64, 96), torch.rand(1, channels, 128, 160), _real_input(small_dataset, modality)):
+        with torch.no_grad():
+            expected = [t.numpy() for t in reference(x)]
+        got = session.run(None, {"images": x.numpy()})
+        assert [g.shape for g in got] == [e.shape for e in expected]
+        assert max(float(np.abs(g - e).max()) for g, e in zip(got, expected)) <= 1e-4
+
+
+@pytest.mark.parametrize("modality", ["fused", "rgb"])
+def test_torchscript_matches_pytorch(tmp_path: Path, small_dataset: Path, modality: str) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", modality)
+    summary = export(ckpt, "torchscript", tmp_path / "m.torchscript")
+    assert summary.max_abs_diff <= 1e-5
+    reference = ExportedDetector(model_from_checkpoint(load_checkpoint(ckpt))).eval()
+    extra = {"fusion.json": ""}
+    module = load_torchscript(tmp_path / "m.torchscript", torch.device("cpu"), extra)
+    meta = json.loads(extra["fusion.json"])
+    assert meta["modality"] == modality and meta["classes"] == ["target"] and meta["format_version"] == 1
+    channels = 6 if modality == "fused" else 3
+    for x in (torch.rand(2, channels, 64, 96), _real_input(small_dataset, modality)):
+        with torch.no_grad():
+            for g, e in zip(module(x), reference(x)):
+                assert float((g - e).abs().max()) <= 1e-5
+
+
+def test_onnx_declares_the_opset_asked_for_and_carries_metadata(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    for opset in (13, 17):
+        path = export(ckpt, "onnx", tmp_path / f"m{opset}.onnx", opset=opset).path
+        proto = onnx.load(str(path))
+        assert [o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")] == [opset]
+        onnx.checker.check_model(proto)
+        props = {p.key: p.value for p in proto.metadata_props}
+        for key in ("classes", "modality", "channels", "imgsz", "normalization", "anchors", "strides",
+                    "format_version"):
+            assert key in props, key
+        assert json.loads(props["channels"]) == ["R", "G", "B", "X", "Y", "Z"]
+        assert json.loads(props["strides"]) == [32, 16, 8]
+        assert json.loads(props["normalization"])["xyz_scale"] == [12.0, 3.0, 1.5]
+        assert [o.name for o in proto.graph.output] == ["detections", "head32", "head16", "head8"]
+        batch = proto.graph.input[0].type.tensor_type.shape.dim[0]
+        assert batch.dim_param == "batch"
+    meta = read_onnx_metadata(tmp_path / "m17.onnx")
+    assert meta["modality"] == "fused" and meta["anchors"][0] == [7, 10]
+
+
+def test_raw_only_export_and_fixed_size(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "rgb")
+    path = export(ckpt, "onnx", tmp_path / "raw.onnx", raw_only=True, imgsz=(64, 64)).path
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [o.name for o in session.get_outputs()] == ["head32", "head16", "head8"]
+    out = session.run(None, {"images": np.random.rand(2, 3, 64, 64).astype(np.float32)})
+    assert out[0].shape == (2, 30, 2, 2)
+
+
+@pytest.mark.slow
+def test_full_size_model_exports(tmp_path: Path) -> None:
+    """The full 6-channel Darknet-53 model: ONNX export with its parity check (at a small input, for time)."""
+    ckpt = _checkpoint(tmp_path / "full.pt", "fused", ModelConfig(), imgsz=(128, 96))
+    summary = export(ckpt, "onnx", tmp_path / "full.onnx")
+    assert summary.max_abs_diff <= 1e-4
+    assert (tmp_path / "full.onnx").stat().st_size > 200e6  # 61.5 M float32 parameters
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    old = load_checkpoint(ckpt)
+    torch.save({**old, "format_version": 0}, tmp_path / "old.pt")
+    with pytest.raises(InputError, match="format version 0"):
+        export(tmp_path / "old.pt", "onnx")
+    path = export(ckpt, "onnx", tmp_path / "m.onnx").path
+    (tmp_path / "cut.onnx").write_bytes(path.read_bytes()[:5000])
+    with pytest.raises(InputError, match="not a readable ONNX"):
+        read_onnx_metadata(tmp_path / "cut.onnx")
+    env = {**os.environ}
+    for args, message in ((["export", str(tmp_path / "old.pt")], "format version 0"),
+                          (["export", str(ckpt), "--imgsz", "100"], "multiples of 32"),
+                          (["export", str(tmp_path / "missing.pt")], "no such checkpoint")):
+        r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", *args], capture_output=True, text=True, env=env,
+                           check=False)
+        assert r.returncode == 2 and message in r.stderr and r.stderr.count("\n") == 1, r.stderr
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_cli_export_writes_beside_the_checkpoint(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "xyz")
+    r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "export", str(ckpt), "--format", "torchscript"],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "m.torchscript").is_file() and "max |difference|" in r.stdout
