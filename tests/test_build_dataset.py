@@ -162,7 +162,7 @@ def test_labels_from_a_folder_and_their_problems(recording, tmp_path):
 
 def test_workers_give_the_same_dataset(recording, tmp_path):
     recs = [recording(format="bag", seed=s).path for s in (21, 22)]
-    entries = lambda: [Entry([p], "GL", "train", name=f"r{i}") for i, p in enumerate(recs)]  # noqa: E731
+    entries = lambda: [Entry([p], "GL", "train", name=f"r{i}") for i, p in enumerate(recs)]
     one = build_dataset(entries(), RIG, FAST, tmp_path / "one", workers=1)
     two = build_dataset(entries(), RIG, FAST, tmp_path / "two", workers=2)
     assert one.samples == two.samples > 0

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
-from fusion_data.errors import InputError
 from fusion_eval.evaluate import EvalSettings, evaluate, row_summaries
 from fusion_eval.results import read_results
 from fusion_eval.table import column_label, table, to_csv, to_latex, to_markdown
 from fusion_train.export import export
+
+from fusion_data.errors import InputError
 
 pytest.importorskip("onnxruntime")
 

@@ -11,9 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import InputError
 from fusion_train.checkpoint import load_checkpoint, save_checkpoint
 from fusion_train.config import ModelConfig
 from fusion_train.data import DetectionDataset, Normalization
@@ -25,6 +22,9 @@ from fusion_train.export import (
     read_onnx_metadata,
 )
 from fusion_train.model import build_model
+
+from fusion_data.dataset.reader import Dataset
+from fusion_data.errors import InputError
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
