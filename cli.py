@@ -408,7 +408,8 @@ def export_(
     opset_note = f", opset {m['opset']}" if fmt == "onnx" else ""
     _say(f"wrote {summary.path} ({fmt}{opset_note}, {m['modality']} "
          f"{','.join(m['channels'])}, {m['imgsz'][0]}x{m['imgsz'][1]}{', dynamic size' if dynamic else ''}, "
-         f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g})")
+         f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g}"
+         + (f" + {summary.rtol:g} x |value|)" if summary.rtol else ")"))
 
 
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",

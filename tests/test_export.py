@@ -153,3 +153,15 @@ def test_cli_export_writes_beside_the_checkpoint(tmp_path: Path) -> None:
                        capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "m.torchscript").is_file() and "max |difference|" in r.stdout
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
+def test_half_precision_export_runs_in_its_runtime(tmp_path: Path, fmt: str) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    summary = export(ckpt, fmt, tmp_path / f"h.{fmt}", half=True)
+    assert summary.metadata["dtype"] == "float16"
+    from fusion_eval.runner import load_runner
+
+    runner = load_runner(summary.path)
+    rows = runner.decoded(torch.rand(1, 6, 64, 96))
+    assert rows.dtype == torch.float32 and torch.isfinite(rows).all()

@@ -23,8 +23,8 @@ ONNX uses PyTorch's TorchScript-based exporter, which writes the opset asked
 for; the dynamo exporter may silently write another (it stays at 18). The
 file's declared opset is checked after export, ``onnx.checker`` runs, and
 onnxruntime is compared with PyTorch on a random input: an export that
-misses the tolerance (1e-4; TorchScript 1e-5; 5e-2 for ``half``) is an error
-and its file is removed.
+misses the tolerance (max absolute difference 1e-4; TorchScript 1e-5; for
+``half`` 5e-2 plus 1 % of the value) is an error and nothing is written.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ EXPORT_FORMAT = "fusion-export"
 EXPORT_VERSION = 1
 TOLERANCE = {"onnx": 1e-4, "torchscript": 1e-5}
 HALF_TOLERANCE = 5e-2
+HALF_RTOL = 1e-2
 DECODED_COLUMNS = ("cx", "cy", "w", "h", "sigma_x", "sigma_y", "sigma_w", "sigma_h", "objectness")
 
 
@@ -75,6 +76,7 @@ class ExportSummary:
     format: str
     max_abs_diff: float
     tolerance: float
+    rtol: float
     metadata: dict
 
 
@@ -143,13 +145,15 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
             outputs = _run_torchscript(tmp, example, dev)
         diff = max(float(np.abs(a - b).max()) for a, b in zip(reference, outputs))
         tol = HALF_TOLERANCE if half else TOLERANCE[fmt]
-        if not diff <= tol:
-            raise StateError(f"{path}: the exported model differs from PyTorch by {diff:.3g} (tolerance {tol:g}); "
-                             "nothing written")
+        # float16 carries 11 bits: its coordinates in pixels round to about 1/1000 of their size
+        rtol = HALF_RTOL if half else 0.0
+        if not all((np.abs(a - b) <= tol + rtol * np.abs(a)).all() for a, b in zip(reference, outputs)):
+            raise StateError(f"{path}: the exported model differs from PyTorch by up to {diff:.3g} (tolerance "
+                             f"{tol:g}{f' + {rtol:g} x |value|' if rtol else ''}); nothing written")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    return ExportSummary(path, fmt, diff, tol, meta)
+    return ExportSummary(path, fmt, diff, tol, rtol, meta)
 
 
 def _export_onnx(wrapper: nn.Module, example: torch.Tensor, path: Path, opset: int, dynamic: bool,
