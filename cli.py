@@ -412,6 +412,31 @@ def export_(
          + (f" + {summary.rtol:g} x |value|)" if summary.rtol else ")"))
 
 
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder (a killed demo continues here)."),
+    quick: bool = typer.Option(False, "--quick", help="The smoke path: a tiny run in a few minutes."),
+    full: bool = typer.Option(False, "--full", help="The paper's settings: full model, 512x512 (for a GPU)."),
+    device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
+) -> None:
+    """From nothing to Table III: synthesise flights, build the dataset, train fused, vision-only and LiDAR-only
+    models, evaluate them, and write a report."""
+    from fusion_eval.demo import PRESETS, run_demo
+    from fusion_train.trainer import resolve_device
+
+    from fusion_data.errors import ConfigError
+
+    if quick and full:
+        raise ConfigError("choose --quick or --full, not both")
+    preset = PRESETS["quick" if quick else "full" if full else "default"]
+    dev = resolve_device(device)
+    _say(f"fusion demo ({preset.name}): {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, "
+         f"{preset.epochs} epochs, {dev}; report in {out}")
+    summary = run_demo(out, preset, dev, progress=_settings.progress, say=_say)
+    typer.echo("\nTable III (mAP-50, %):\n" + summary.table_markdown)
+    _say(f"\nreport: {summary.out / 'README.md'} (total {summary.total_seconds / 60:.1f} min)")
+
+
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",
                     no_args_is_help=True)
 app.add_typer(bench, name="bench")
@@ -465,6 +490,7 @@ def bench_ingest(
     topic: str = typer.Option("/livox/lidar", "--topic", help="LiDAR topic."),
     duration: float = typer.Option(10.0, "--duration", min=1.0, help="Length of the synthetic recording (s)."),
     repeats: int = typer.Option(5, "--repeats", min=1, help="Timed reads per fast reader (medians are reported)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Reading speed: our reader and decoders against rosbags' raw read + numpy view of the same file."""
     _single_thread()
@@ -480,6 +506,13 @@ def bench_ingest(
             _say(f"writing a {duration:g} s synthetic recording ...")
             recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
         rows = run_read_bench(recording, topic, repeats=repeats)
+    if as_json:
+        import dataclasses
+        import json
+
+        typer.echo(json.dumps({"meta": {"topic": topic, "repeats": repeats},
+                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        return
     typer.echo(f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
                "page cache warm")
     typer.echo(format_read_table(rows))
@@ -497,6 +530,7 @@ def bench_build(
     repeats: int = typer.Option(1, "--repeats", min=1, help="Builds per configuration (medians are reported)."),
     labels: bool = typer.Option(True, "--labels/--no-labels", help="Also measure the automatic labels' IoU "
                                 "against the synthetic ground truth."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Build speed (samples/s by worker count) and automatic-label IoU, on synthetic recordings by default."""
     _single_thread()
@@ -518,13 +552,23 @@ def bench_build(
             _say(f"writing {count} synthetic recordings of {duration:g} s ...")
             recordings = synth_recordings(Path(tmp), count, duration)
         rows = run_build_bench(recordings, the_rig, cfg, counts, repeats=repeats, folder=Path(tmp))
-        typer.echo(f"build-dataset of {len(recordings)} recording(s), k = {k}, {cfg.method} gamma {cfg.gamma}, "
-                   f"l = {cfg.kernel}, 672x376; median of {repeats}")
-        typer.echo(format_build_table(rows))
+        agree = None
         if labels:
             if the_rig.topics.target_pose is None:
                 raise InputError(f"rig {rig}: no target_pose topic to label from; use --no-labels")
             agree = label_agreement(recordings[0], the_rig, cfg, the_rig.topics.target_pose, folder=Path(tmp))
+        if as_json:
+            import dataclasses
+            import json
+
+            typer.echo(json.dumps({"meta": {"k": k, "repeats": repeats, "recordings": len(recordings)},
+                                   "rows": [dataclasses.asdict(r) for r in rows],
+                                   "labels": dataclasses.asdict(agree) if agree else None}, indent=1))
+            return
+        typer.echo(f"build-dataset of {len(recordings)} recording(s), k = {k}, {cfg.method} gamma {cfg.gamma}, "
+                   f"l = {cfg.kernel}, 672x376; median of {repeats}")
+        typer.echo(format_build_table(rows))
+        if agree is not None:
             typer.echo(f"automatic labels of {recordings[0].name}: mean IoU {agree.mean_iou:.3f} with the ground "
                        f"truth over {agree.boxes} boxes of 10 px or more ({agree.missed} missed)")
 
@@ -657,6 +701,48 @@ def bench_eval(
         return
     typer.echo(f"{images} images, {per_image} detections each, one class; median of {repeats} (pycocotools once)")
     typer.echo(format_metric_table(rows))
+
+
+#: What ``fusion bench all`` runs: each benchmark at sizes that finish in minutes on a 2-core CPU.
+BENCH_ALL = {
+    "preprocess": ["--repeats", "10"],
+    "ingest": ["--duration", "5"],
+    "build": ["--count", "2", "--duration", "5"],
+    "model": ["--repeats", "5"],
+    "train": ["--models", "nano,full", "--batch", "4", "--steps", "3"],
+    "eval": [],
+}
+
+
+@bench.command("all")
+def bench_all(
+    only: str = typer.Option(",".join(BENCH_ALL), "--only", help="Benchmarks to run, comma separated."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object with every benchmark's results."),
+) -> None:
+    """Every benchmark, one after another, each in its own process (each pins its own threads)."""
+    import json
+    import subprocess
+
+    from fusion_data.errors import ConfigError, StateError
+
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    unknown = [n for n in names if n not in BENCH_ALL]
+    if unknown:
+        raise ConfigError(f"--only {only!r}: unknown benchmark {unknown[0]!r} (choose from {', '.join(BENCH_ALL)})")
+    collected = {}
+    for name in names:
+        cmd = [sys.executable, "-m", "fusion_cli.cli", "-q", "bench", name, *BENCH_ALL[name]]
+        if as_json:
+            r = subprocess.run([*cmd, "--json"], capture_output=True, text=True, check=False)
+            if r.returncode:
+                raise StateError(f"bench {name} failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
+            collected[name] = json.loads(r.stdout)
+            continue
+        typer.echo(f"\n## fusion bench {name} {' '.join(BENCH_ALL[name])}\n")
+        if subprocess.run(cmd, check=False).returncode:
+            raise StateError(f"bench {name} failed")
+    if as_json:
+        typer.echo(json.dumps(collected, indent=1))
 
 
 def main() -> None:

@@ -1,10 +1,12 @@
-"""`fusion bench preprocess`: the Table I analog runs, and its numbers hold the equalities it reports."""
+"""`fusion bench`: the Table I analog runs and its numbers hold the equalities it reports; `bench all`."""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+
+import pytest
 
 
 def test_bench_preprocess_json(tmp_path):
@@ -70,3 +72,16 @@ def test_bench_build_times_every_configuration_on_the_same_samples(tmp_path):
     assert rows[1][4] == "1.00x"
     line = next(x for x in out.stdout.splitlines() if x.startswith("automatic labels"))
     assert float(line.split("mean IoU ")[1].split()[0]) >= 0.85
+
+
+def test_bench_all_collects_json_and_refuses_unknown_names():
+    r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "bench", "all", "--only", "eval", "--json"],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    rows = {row["what"]: row for row in doc["eval"]["rows"]}
+    assert rows["COCO AP50 (101 points)"]["value"] == pytest.approx(
+        rows["pycocotools evaluate + accumulate"]["value"], abs=1e-9)
+    bad = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "bench", "all", "--only", "speed"],
+                         capture_output=True, text=True, check=False)
+    assert bad.returncode == 2 and "unknown benchmark 'speed'" in bad.stderr

@@ -1,0 +1,243 @@
+"""``fusion demo``: from nothing to the paper's Table III on the synthetic world, in one command.
+
+Stages, each a line on the terminal with its time:
+
+1. synthesise recordings of GL, LL, CD and GL-D, separate ones (own seed,
+   own flight) for train, val and test, as the paper's independent test set;
+2. build the RGBXYZ dataset (split by recording);
+3. train the fused, vision-only and LiDAR-only models the same way;
+4. evaluate the three on the test split: Table III;
+5. write the report folder: README.md with the table and every setting,
+   precision-recall curves, the dataset's preview mosaic, example detections.
+
+A stage whose output is complete is not redone, so a killed demo continues
+where it stopped. Sizes (:data:`PRESETS`): ``quick`` is the smoke path
+(minutes, shows that the chain works, not accuracy); ``default`` finishes
+in about a quarter of an hour on a 2-core CPU with the nano model at
+320x192; ``full`` is the paper's setting (the full model at 512x512, for a
+GPU).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from fusion_data.errors import StateError
+
+SUBSETS = ("GL", "LL", "CD", "GL-D")
+SPLITS = ("train", "val", "test")
+#: Flights per split: the test set is flown differently from the training set.
+FLIGHTS = {"train": "square", "val": "circle", "test": "line"}
+MODALITIES = ("rgb", "xyz", "fused")
+PAPER_LINE = ("Paper (Table III, smooth / gamma 0.1 column for fused): vision-only 84.64 / 94.29 / 39.61 / 80.66 / "
+              "76.09, LiDAR-only 98.68 / 98.74 / 99.00 / 98.76 / 89.6, fused 98.51 / 97.59 / 99.86 / 98.50 / 94.6 "
+              "(GL / LL / CD / SUM / GL-D+SUM).")
+
+
+@dataclass(frozen=True)
+class DemoPreset:
+    """The size of a demo run."""
+
+    name: str
+    seconds: dict[str, float]  # recording length per split, per subset
+    k: int
+    model: str
+    imgsz: tuple[int, int]
+    epochs: int
+    batch: int
+    lr: float
+    optimizer: str
+    val_every: int
+    method: str = "discretized"
+    gamma: float = 0.1
+    augment: dict = field(default_factory=dict)
+
+
+PRESETS = {
+    "quick": DemoPreset("quick", {"train": 2.0, "val": 1.0, "test": 1.5}, 10, "nano", (128, 96), 3, 8, 0.003,
+                        "adam", 3),
+    "default": DemoPreset("default", {"train": 8.0, "val": 3.0, "test": 5.0}, 20, "nano", (320, 192), 16, 8,
+                          0.003, "adam", 4),
+    "full": DemoPreset("full", {"train": 120.0, "val": 30.0, "test": 40.0}, 40, "full", (512, 512), 100, 16, 0.001,
+                       "sgd", 1),
+}
+
+
+@dataclass
+class DemoSummary:
+    """Where the report went, the table, and the time of each stage."""
+
+    out: Path
+    table_markdown: str
+    stage_seconds: dict[str, float]
+    total_seconds: float
+
+
+def _check_out(out: Path, preset: DemoPreset) -> None:
+    marker = out / "demo.json"
+    if marker.is_file():
+        old = json.loads(marker.read_text())
+        if old.get("preset") != json.loads(json.dumps(asdict(preset))):
+            raise StateError(f"{out}: holds a demo of another size ({old.get('preset', {}).get('name')}); "
+                             f"choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({"preset": asdict(preset)}, indent=1))
+
+
+def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress: bool = False,
+             say: Callable[[str], None] = print) -> DemoSummary:
+    """Run every stage (see the module docstring) into ``out``."""
+    out = Path(out)
+    _check_out(out, preset)
+    stages: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    def stage(name: str, fn: Callable[[], str]) -> None:
+        t = time.perf_counter()
+        say(f"[{len(stages) + 1}/5] {name} ...")
+        detail = fn()
+        stages[name] = time.perf_counter() - t
+        say(f"      {detail} ({stages[name]:.0f} s)")
+
+    recordings: list[tuple[str, str, Path]] = []
+    stage("synthesise recordings", lambda: synthesize_recordings(out / "recordings", preset, recordings, progress))
+    dataset = out / "dataset"
+    stage("build the dataset", lambda: build_demo_dataset(dataset, preset, recordings, progress))
+    runs: dict[str, Path] = {}
+    stage("train fused, vision-only and LiDAR-only models", lambda: train_models(out / "runs", dataset, preset, device,
+                                                                           runs, progress, say))
+    results: list[dict] = []
+    stage("evaluate on the test split", lambda: evaluate_models(out / "eval", dataset, runs, device, results, progress))
+    table_md: list[str] = []
+    stage("write the report", lambda: _report(out, dataset, preset, results, stages, table_md))
+    total = time.perf_counter() - t_all
+    return DemoSummary(out, table_md[0], stages, total)
+
+
+def synthesize_recordings(folder: Path, preset: DemoPreset, recordings: list, progress: bool) -> str:
+    """Write the recordings (subset x split) that are missing into ``folder``; append (subset, split, path)."""
+    from fusion_data.synth.config import SynthConfig
+    from fusion_data.synth.recorder import synthesize
+    from fusion_data.synth.truth import truth_path
+
+    folder.mkdir(parents=True, exist_ok=True)
+    made = 0
+    for i, subset in enumerate(SUBSETS):
+        for j, split in enumerate(SPLITS):
+            path = folder / f"{subset.lower()}-{split}.bag"
+            recordings.append((subset, split, path))
+            if path.exists() and truth_path(path).exists():
+                continue
+            cfg = SynthConfig(scenario=subset, flight=FLIGHTS[split], duration_s=preset.seconds[split],
+                              seed=100 + 10 * i + j, image="jpeg")
+            synthesize(cfg, path, overwrite=True, progress=progress)
+            made += 1
+    seconds = sum(preset.seconds.values()) * len(SUBSETS)
+    return f"{len(recordings)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
+
+
+def build_demo_dataset(dataset: Path, preset: DemoPreset, recordings: list, progress: bool) -> str:
+    """Build the dataset of the recordings with the preset's k, method and gamma, unless it exists."""
+    from fusion_data.dataset.build import build_dataset
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.dataset.manifest import Entry
+    from fusion_data.dataset.reader import Dataset
+    from fusion_data.rig import load_rig
+
+    if not (dataset / "dataset.yaml").is_file():
+        entries = [Entry([p], subset, split, name=p.stem) for subset, split, p in recordings]
+        cfg = BuildConfig(k=preset.k, method=preset.method, gamma=preset.gamma)
+        build_dataset(entries, load_rig("bit-mid40-zed2"), cfg, dataset, overwrite=True, progress=progress)
+    ds = Dataset(dataset)
+    counts = {s: len(ds.select(split=s)) for s in SPLITS}
+    return f"{len(ds)} samples (train {counts['train']}, val {counts['val']}, test {counts['test']}) in {dataset}"
+
+
+def train_models(folder: Path, dataset: Path, preset: DemoPreset, device: str, runs: dict, progress: bool,
+                 say: Callable[[str], None], modalities: tuple[str, ...] = MODALITIES) -> str:
+    """Train (or finish training) one model per modality into ``folder/<modality>``; fill ``runs``."""
+    from fusion_train.checkpoint import load_checkpoint
+    from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
+    from fusion_train.trainer import train
+
+    from fusion_data.config import load_model, resolve_preset
+
+    model_cfg = load_model(ModelConfig, resolve_preset("model", preset.model))
+    cfg = TrainConfig(epochs=preset.epochs, batch=preset.batch, imgsz=preset.imgsz, optimizer=preset.optimizer,
+                      lr=preset.lr, burn_in=1000 if preset.optimizer == "sgd" else 50,
+                      schedule="step" if preset.optimizer == "sgd" else "cosine", val_every=preset.val_every,
+                      augment=AugmentConfig(**preset.augment))
+    lines = []
+    for modality in modalities:
+        run = folder / modality
+        runs[modality] = run
+        last = run / "last.pt"
+        done = last.is_file() and load_checkpoint(last)["epoch"] >= cfg.epochs
+        if not done:
+            resume = last.is_file()
+            summary = train(dataset, modality, model_cfg, cfg, run, device=device, resume=resume, progress=progress,
+                            say=lambda _: None)
+            best = summary.best_map50
+            lines.append(f"{modality} {best * 100:.1f}" if best is not None else modality)
+            say(f"      {modality}: {summary.epochs} epochs in {summary.seconds:.0f} s, best val mAP-50 "
+                + (f"{best * 100:.2f}" if best is not None else "-"))
+        else:
+            lines.append(f"{modality} (done before)")
+    return f"{model_cfg.name} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs each: " + \
+        ", ".join(lines)
+
+
+def evaluate_models(folder: Path, dataset: Path, runs: dict, device: str, results: list, progress: bool) -> str:
+    """Evaluate each run's best.pt on the test split into ``folder/<modality>`` (unless done); fill ``results``."""
+    from fusion_eval.evaluate import EvalSettings, evaluate
+    from fusion_eval.results import read_results
+
+    for modality, run in runs.items():
+        target = folder / modality
+        if (target / "results.json").is_file():
+            results.append(read_results(target))
+            continue
+        results.append(evaluate(run / "best.pt", dataset, EvalSettings(split="test"), target, device=device,
+                                progress=progress))
+    return f"{len(results)} models on the test split: {folder}"
+
+
+def _report(out: Path, dataset: Path, preset: DemoPreset, results: list, stages: dict, table_md: list) -> str:
+    from fusion_eval.table import table, to_csv, to_latex, to_markdown
+
+    from fusion_data.dataset.inspect import preview
+    from fusion_data.dataset.reader import Dataset
+
+    parts = table(results)
+    md = to_markdown(*parts)
+    table_md.append(md)
+    for suffix, text in (("md", md), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
+        (out / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
+    ds = Dataset(dataset)
+    preview(ds, out / "preview.png")
+    counts = {sub: {sp: len(ds.select(split=sp, subsets=[sub])) for sp in SPLITS} for sub in SUBSETS}
+    lines = [f"# fusion demo ({preset.name})", "",
+             "Table III on the synthetic world: mAP-50 (%, darknet's all-point AP) per test subset.", "", md, "",
+             PAPER_LINE, "",
+             "## Settings", "",
+             (f"- recordings: per subset {preset.seconds['train']:g} s train, {preset.seconds['val']:g} s val, "
+              f"{preset.seconds['test']:g} s test, each its own seed; flights {FLIGHTS}"),
+             (f"- dataset: k = {preset.k} scans, {preset.method} up-sampling (gamma {preset.gamma:g}), split by "
+              f"recording; samples per subset and split: {counts}"),
+             (f"- models: {preset.model}, input {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, batch "
+              f"{preset.batch}, {preset.optimizer} lr {preset.lr:g}, validation every {preset.val_every} epochs; "
+              "best checkpoint by val mAP-50 evaluated on test"),
+             "", "## Time per stage", ""]
+    lines += [f"- {name}: {sec:.0f} s" for name, sec in stages.items()]
+    lines += ["", "## Figures", "", "![dataset preview](preview.png)", ""]
+    for r in results:
+        modality = r["model"]["modality"]
+        lines += [f"### {modality}", "", f"![precision-recall](eval/{modality}/pr/SUM.png)", ""]
+        examples = sorted((out / "eval" / modality / "examples").glob("*.png"))[:4]
+        lines += [f"![{e.stem}]({e.relative_to(out)})" for e in examples] + [""]
+    (out / "README.md").write_text("\n".join(lines), encoding="utf-8")
+    return f"{out / 'README.md'}, {out / 'table.md'}, preview and figures"

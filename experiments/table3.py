@@ -1,0 +1,82 @@
+"""The paper's Table III on the synthetic world: vision-only, LiDAR-only and four fused models.
+
+Datasets are built from the same recordings with the smooth (reordered)
+up-sampling and the discretized one at gamma 0.1, 0.2 and 1; vision-only and
+LiDAR-only train on the smooth dataset (vision-only does not depend on the
+up-sampling), one fused model on each dataset. Every model is trained the
+same way and scored on the test split (recordings of their own seeds and
+flights): rows GL, LL, CD, SUM, GL-D+SUM.
+
+    python experiments/table3.py --out runs/table3 [--size cpu] [--device auto]
+
+Stages that finished are not redone (rerun the same command after a kill).
+Prints the table next to the paper's and writes it to OUT/table3.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from fusion_eval.demo import PRESETS, build_demo_dataset, evaluate_models, synthesize_recordings, train_models
+from fusion_eval.table import table, to_markdown
+from fusion_train.trainer import resolve_device
+
+#: Sizes: ``cpu`` finishes in about an hour on a 2-core CPU; ``gpu`` is the paper's model and input.
+SIZES = {
+    "cpu": replace(PRESETS["default"], name="table3-cpu", seconds={"train": 10.0, "val": 3.0, "test": 5.0},
+                   epochs=14, val_every=7),
+    "gpu": replace(PRESETS["full"], name="table3-gpu"),
+}
+BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
+          "gamma=1": ("discretized", 1.0)}
+PAPER = {"vision-only": [84.64, 94.29, 39.61, 80.66, 76.09], "LiDAR-only": [98.68, 98.74, 99.00, 98.76, 89.6],
+         "fused (smooth / gamma=0.1)": [98.51, 97.59, 99.86, 98.50, 94.6]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/table3"))
+    parser.add_argument("--size", choices=sorted(SIZES), default="cpu")
+    parser.add_argument("--device", default="auto")
+    args = parser.parse_args()
+    preset, device = SIZES[args.size], resolve_device(args.device)
+    out = args.out
+    t0 = time.perf_counter()
+    recordings: list = []
+    print(synthesize_recordings(out / "recordings", preset, recordings, False), flush=True)
+    runs: dict[str, dict[str, Path]] = {}
+    results: list[dict] = []
+    for name, (method, gamma) in BUILDS.items():
+        build = replace(preset, method=method, gamma=gamma)
+        dataset = out / "datasets" / name
+        print(f"{name}: {build_demo_dataset(dataset, build, recordings, False)}", flush=True)
+        modalities = ("rgb", "xyz", "fused") if name == "smooth" else ("fused",)
+        runs[name] = {}
+        print("  " + train_models(out / "runs" / name, dataset, build, device, runs[name], False,
+                                  lambda line: print(line, flush=True), modalities), flush=True)
+        evaluate_models(out / "eval" / name, dataset, runs[name], device, results, False)
+    parts = table(results)
+    ours = to_markdown(*parts)
+    paper = ["| test subset | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER)]
+    for i, row in enumerate(("GL", "LL", "CD", "SUM", "GL-D+SUM")):
+        paper.append(f"| {row} | " + " | ".join(f"{v[i]:.2f}" for v in PAPER.values()) + " |")
+    wall = time.perf_counter() - t0
+    text = "\n".join([
+        f"# Table III on the synthetic world ({preset.name})", "", ours, "", "Paper (Table III):", "",
+        "\n".join(paper), "",
+        (f"Settings: {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, batch "
+         f"{preset.batch}, {preset.optimizer} lr {preset.lr:g}; recordings per subset {preset.seconds}; "
+         f"k = {preset.k}."),
+        f"Machine: {platform.processor() or platform.machine()}, device {device}; wall time {wall / 60:.1f} min.", ""])
+    (out / "table3.md").write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
