@@ -331,6 +331,7 @@ def eval_(
     conf: float = typer.Option(0.005, "--conf", min=0.0, max=1.0, help="Score threshold of kept detections."),
     nms: float = typer.Option(0.45, "--nms", min=0.0, max=1.0, help="NMS IoU threshold."),
     batch: int = typer.Option(8, "--batch", min=1, help="Images per inference batch."),
+    examples: int = typer.Option(2, "--examples", min=0, help="Best and worst example images per subset."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto (checkpoints, TorchScript)."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Output folder.",
                                     show_default="runs/eval/<dataset>"),
@@ -347,10 +348,9 @@ def eval_(
     unknown = [s for s in chosen if s not in ("GL", "LL", "CD", "GL-D")]
     if unknown or not chosen:
         raise ConfigError(f"--subsets {subsets!r}: choose from GL, LL, CD, GL-D")
-    settings = EvalSettings(split=split, subsets=chosen, iou=iou, conf=conf, nms=nms, batch=batch)
+    settings = EvalSettings(split=split, subsets=chosen, iou=iou, conf=conf, nms=nms, batch=batch, examples=examples)
     root = out if out is not None else Path("runs") / "eval" / data.name
-    names = [m.stem if len(models) == len({p.stem for p in models}) else f"{m.parent.name}-{m.stem}"
-             for m in models]
+    names = _unique_names(models)
     results = []
     for model, name in zip(models, names):
         folder = root / name if len(models) > 1 else root
@@ -361,8 +361,21 @@ def eval_(
         parts = table(results)
         for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
             (root / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
-        typer.echo("\nTable III (mAP-50, %):\n" + to_markdown(*parts))
+        typer.echo(f"\nTable III (mAP at IoU {iou:g}, darknet all-point, %):\n" + to_markdown(*parts))
         _say(f"  tables: {root / 'table.md'}, .csv, .tex")
+
+
+def _unique_names(paths: list[Path]) -> list[str]:
+    """Folder names for several model files: the file name, with its folder where names repeat, numbered
+    where they still do."""
+    names = [p.name for p in paths]
+    names = [f"{p.parent.name}-{p.name}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(f"{n}-{seen[n]}" if names.count(n) > 1 else n)
+    return out
 
 
 @app.command("table")
@@ -392,7 +405,7 @@ def export_(
     imgsz: str | None = typer.Option(None, "--imgsz", help="Input size N or WxH.",
                                      show_default="the training size"),
     dynamic: bool = typer.Option(False, "--dynamic", help="Dynamic height and width too (batch always is)."),
-    opset: int = typer.Option(17, "--opset", min=9, help="ONNX opset."),
+    opset: int = typer.Option(17, "--opset", help="ONNX opset (11 to 23)."),
     half: bool = typer.Option(False, "--half", help="float16 weights and input (for GPUs)."),
     raw_only: bool = typer.Option(False, "--raw-only", help="Only the raw head outputs, no decoded detections."),
     device: str = typer.Option("cpu", "--device", help="Device to trace on (cuda for --half)."),
@@ -409,7 +422,8 @@ def export_(
     _say(f"wrote {summary.path} ({fmt}{opset_note}, {m['modality']} "
          f"{','.join(m['channels'])}, {m['imgsz'][0]}x{m['imgsz'][1]}{', dynamic size' if dynamic else ''}, "
          f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g}"
-         + (f" + {summary.rtol:g} x |value|)" if summary.rtol else ")"))
+         + (f" + {summary.rtol:g} x |value|)" if summary.rtol else ")")
+         + (f"; to the float32 checkpoint {summary.fp32_diff:.2e}" if half else ""))
 
 
 @app.command()

@@ -2,8 +2,8 @@
 
 For one model file (checkpoint, ONNX or TorchScript) and one dataset split:
 inference in batches with the model's own modality, normalisation and input
-size (letterboxed as in training), every detection kept with its sigmas
-above ``conf`` after NMS; then per row of Table III (GL, LL, CD, SUM,
+size (letterboxed as in training), the detections above ``conf`` kept with
+their sigmas after NMS (at most :data:`MAX_DET` per image); then per row of Table III (GL, LL, CD, SUM,
 GL-D+SUM; see :mod:`fusion_eval.rows`) and per class: darknet's AP
 (all-point, the headline), VOC 11-point AP, and COCO's AP50, AP75 and
 AP50:95 (101 points), with the counts.
@@ -22,6 +22,7 @@ Written to the output folder:
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,9 @@ from fusion_data.dataset.reader import Dataset
 from fusion_data.errors import InputError
 
 EXAMPLE_THRESHOLD = 0.25
+#: Detections kept per image after NMS, best first (darknet keeps all above the threshold; a cap bounds an
+#: untrained model, which scores every anchor; 300 is three times COCO's 100 and far above any real scene).
+MAX_DET = 300
 
 
 @dataclass
@@ -96,12 +100,14 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
                          f"{', '.join(f'{sp}/{su}' for sp, su in have) or 'nothing'})")
     data = DetectionDataset(ds, rows, runner.modality, runner.normalization, runner.imgsz, None)
     dets = [det for _, det in predict(runner.decoded, data, settings.batch, settings.conf, settings.nms,
-                                      progress=f"eval {runner.path.name}" if progress else None)]
+                                      max_det=MAX_DET, progress=f"eval {runner.path.name}" if progress else None)]
     truths = [read_truths(data, i) for i in range(len(rows))]
     subset_of = np.array([r.subset for r in rows])
     present = set(subset_of.tolist())
     n_classes = len(ds.classes)
     out = Path(out)
+    for sub in ("pr", "examples"):  # figures of an earlier evaluation in this folder would mix with these
+        shutil.rmtree(out / sub, ignore_errors=True)
     (out / "pr").mkdir(parents=True, exist_ok=True)
     table = row_summaries(dets, truths, subset_of, n_classes, settings.iou)
     for name, subsets in rows_for(present).items():
@@ -117,7 +123,8 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
         pr_curve_png(out / "pr" / f"{name}.png", curves, f"{runner.path.name}: {name} (IoU {settings.iou:g})")
     results = {
         "model": runner.identity(), "dataset": dataset_identity(ds, settings.split),
-        "thresholds": {"iou": settings.iou, "conf": settings.conf, "nms": settings.nms, "coco_max_dets": 100},
+        "thresholds": {"iou": settings.iou, "conf": settings.conf, "nms": settings.nms, "max_det": MAX_DET,
+                       "coco_max_dets": 100},
         "counts": {s: int((subset_of == s).sum()) for s in sorted(present)},
         "rows": table, "seconds": time.perf_counter() - t0, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
@@ -149,10 +156,12 @@ def row_summaries(dets: list[np.ndarray], truths: list[np.ndarray], subset_of: n
 
 def format_rows(results: dict) -> str:
     """The rows of one results dict as a small Markdown table (AP in percent)."""
+    iou = results["thresholds"]["iou"]
     title = (f"{results['model']['name']} ({results['model']['modality']}) on {results['dataset']['name']} "
-             f"{results['dataset']['split']}, IoU {results['thresholds']['iou']:g}")
-    lines = [title,
-             "| row | images | targets | detections | AP50 darknet | AP50 COCO | AP50:95 COCO |",
+             f"{results['dataset']['split']}, IoU {iou:g}")
+    header = (f"| row | images | targets | detections | AP{100 * iou:g} darknet | AP{100 * iou:g} COCO | "
+              "AP50:95 COCO |")
+    lines = [title, header,
              "|---|---|---|---|---|---|---|"]
     for name, r in results["rows"].items():
         def pct(v: float | None) -> str:

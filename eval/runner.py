@@ -26,7 +26,6 @@ from fusion_train.export import (
     read_onnx_metadata,
     read_torchscript_metadata,
 )
-from fusion_train.predict import autocast
 
 from fusion_data.errors import InputError
 
@@ -65,8 +64,26 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def load_runner(path: str | Path, device: str = "cpu", amp: bool = False) -> Runner:
-    """The detector in ``path`` (``.pt`` checkpoint, ``.onnx``, ``.torchscript`` / ``.ts``).
+def _kind(path: Path) -> str:
+    """onnx, torchscript or checkpoint, by suffix, and by content for a TorchScript archive named ``.pt``."""
+    import zipfile
+
+    suffix = path.suffix.lower()
+    if suffix in ONNX_SUFFIXES:
+        return "onnx"
+    if suffix in TORCHSCRIPT_SUFFIXES:
+        return "torchscript"
+    try:
+        with zipfile.ZipFile(path) as z:
+            if any(n.endswith("/constants.pkl") for n in z.namelist()):
+                return "torchscript"
+    except (zipfile.BadZipFile, OSError):
+        pass
+    return "checkpoint"
+
+
+def load_runner(path: str | Path, device: str = "cpu") -> Runner:
+    """The detector in ``path`` (a checkpoint, ``.onnx``, TorchScript by suffix or content).
 
     Raises:
         InputError: missing, unreadable or damaged file, or a file without fusion metadata.
@@ -75,12 +92,11 @@ def load_runner(path: str | Path, device: str = "cpu", amp: bool = False) -> Run
     if not path.is_file():
         raise InputError(f"{path}: no such model file")
     dev = torch.device(device)
-    suffix = path.suffix.lower()
-    if suffix in ONNX_SUFFIXES:
+    kind = _kind(path)
+    if kind == "onnx":
         meta = read_onnx_metadata(path)
         decoded = _onnx_decoded(path, meta, dev)
-        kind = "onnx"
-    elif suffix in TORCHSCRIPT_SUFFIXES:
+    elif kind == "torchscript":
         extra = {"fusion.json": ""}
         try:
             module = load_torchscript(path, dev, extra)
@@ -89,7 +105,6 @@ def load_runner(path: str | Path, device: str = "cpu", amp: bool = False) -> Run
                              f"{str(err).strip().splitlines()[0][:200] if str(err).strip() else err!r}") from None
         meta = read_torchscript_metadata(extra["fusion.json"], path)
         decoded = _torchscript_decoded(module, meta, dev)
-        kind = "torchscript"
     else:
         ckpt = load_checkpoint(path)
         model = model_from_checkpoint(ckpt).to(dev)
@@ -99,11 +114,8 @@ def load_runner(path: str | Path, device: str = "cpu", amp: bool = False) -> Run
 
         @torch.no_grad()
         def decoded(images: torch.Tensor) -> torch.Tensor:
-            with autocast(dev, amp):
-                heads = model(images.to(dev))
-            return decode(heads, model.anchors, model.num_classes)
+            return decode(model(images.to(dev)), model.anchors, model.num_classes)
 
-        kind = "checkpoint"
     return Runner(path, kind, meta["modality"], list(meta.get("channels") or MODALITY_CHANNELS[meta["modality"]]),
                   [str(c) for c in meta["classes"]], Normalization.from_dict(meta["normalization"]),
                   [list(a) for a in meta["anchors"]], tuple(int(v) for v in meta["imgsz"]), _sha256(path),

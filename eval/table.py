@@ -33,11 +33,24 @@ def column_label(results: dict) -> str:
     return f"fused ({method})" if method else "fused"
 
 
+def _column_key(results: dict) -> tuple:
+    """The paper's order: vision-only, LiDAR-only, fused smooth, then fused by increasing gamma."""
+    method = results["dataset"].get("method")
+    gamma = results["dataset"].get("gamma") or 0.0
+    return (_ORDER.get(results["model"]["modality"], 3), {"reordered": 0, "discretized": 1}.get(method, 2),
+            float(gamma), column_label(results))
+
+
 def table(results: Sequence[dict], metric: str = "map_darknet") -> tuple[list[str], list[str], list[list[str]]]:
     """(column labels, row names, cells) with the paper's column order; a label seen twice gets the model name."""
-    ordered = sorted(results, key=lambda r: (_ORDER.get(r["model"]["modality"], 3), column_label(r)))
+    ordered = sorted(results, key=_column_key)
     labels = [column_label(r) for r in ordered]
     labels = [f"{lab} [{r['model']['name']}]" if labels.count(lab) > 1 else lab for lab, r in zip(labels, ordered)]
+    seen: dict[str, int] = {}
+    for i, lab in enumerate(labels):  # still equal (same label and model name): number them
+        seen[lab] = seen.get(lab, 0) + 1
+        if labels.count(lab) > 1:
+            labels[i] = f"{lab} #{seen[lab]}"
     names = [n for n in ROWS if any(n in r["rows"] for r in ordered)]
     cells = []
     for n in names:

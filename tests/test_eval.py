@@ -75,7 +75,9 @@ def test_gl_d_false_positives_lower_only_the_last_row() -> None:
 def test_rows_of_the_subsets_present_only() -> None:
     dets, truths, subsets = _hand_case()
     rows = row_summaries(dets[:1], truths[:1], subsets[:1], 1)
-    assert list(rows) == ["GL", "SUM"]
+    assert list(rows) == ["GL"]  # no SUM of GL alone under the pooled row's name
+    rows = row_summaries(dets[:3], truths[:3], subsets[:3], 1)
+    assert list(rows) == ["GL", "LL", "CD", "SUM"]
 
 
 # --- a trained model, its exports, the files ----------------------------------------------------------------
@@ -109,7 +111,7 @@ def test_eval_files_and_coco_json_agree_with_pycocotools(exported: dict[str, Pat
     assert read_results(tmp_path)["rows"]["GL"]["map_darknet"] == results["rows"]["GL"]["map_darknet"]
     assert results["model"]["modality"] == "fused" and results["dataset"]["method"] == "discretized"
     assert results["counts"] == {"GL": 8}
-    assert {p.name for p in (tmp_path / "pr").iterdir()} == {"GL.png", "SUM.png"}
+    assert {p.name for p in (tmp_path / "pr").iterdir()} == {"GL.png"}
     assert len(list((tmp_path / "examples").glob("GL_*.png"))) >= 2
     with contextlib.redirect_stdout(io.StringIO()):
         gt = coco_mod.COCO(str(tmp_path / "ground_truth.coco.json"))
@@ -138,11 +140,11 @@ def test_table_iii_columns_and_formats(exported: dict[str, Path], eight_samples:
     results = [_fake_results(base, "fused", "discretized", 0.2, 0.9), _fake_results(base, "xyz", "reordered", 0.1, 0.8),
                _fake_results(base, "fused", "reordered", 0.1, 0.95), _fake_results(base, "rgb", "reordered", 0.1, 0.5)]
     labels, names, cells = table(results)
-    assert labels == ["vision-only", "LiDAR-only", "fused (gamma=0.2)", "fused (smooth)"]
-    assert names == ["GL", "SUM"] and cells[0] == ["50.00", "80.00", "90.00", "95.00"]
+    assert labels == ["vision-only", "LiDAR-only", "fused (smooth)", "fused (gamma=0.2)"]
+    assert names == ["GL"] and cells[0] == ["50.00", "80.00", "95.00", "90.00"]
     md, csv_text, tex = to_markdown(labels, names, cells), to_csv(labels, names, cells), to_latex(labels, names, cells)
-    assert md.splitlines()[0] == "| test subset | vision-only | LiDAR-only | fused (gamma=0.2) | fused (smooth) |"
-    assert csv_text.splitlines()[1] == "GL,50.00,80.00,90.00,95.00"
+    assert md.splitlines()[0] == "| test subset | vision-only | LiDAR-only | fused (smooth) | fused (gamma=0.2) |"
+    assert csv_text.splitlines()[1] == "GL,50.00,80.00,95.00,90.00"
     assert r"\textbf{95.00}" in tex and r"$\gamma$=0.2" in tex
     assert column_label(results[0]) == "fused (gamma=0.2)"
 
@@ -154,7 +156,7 @@ def test_cli_eval_of_several_models_prints_table_iii(exported: dict[str, Path], 
                        capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     assert "Table III" in r.stdout and (tmp_path / "table.tex").is_file()
-    t = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "table", str(tmp_path / "last"), str(tmp_path / "m")],
+    t = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "table", str(tmp_path / "last.pt"), str(tmp_path / "m.onnx")],
                        capture_output=True, text=True, check=False)
     assert t.returncode == 0, t.stderr
     assert "| GL |" in t.stdout

@@ -165,3 +165,30 @@ def test_half_precision_export_runs_in_its_runtime(tmp_path: Path, fmt: str) -> 
     runner = load_runner(summary.path)
     rows = runner.decoded(torch.rand(1, 6, 64, 96))
     assert rows.dtype == torch.float32 and torch.isfinite(rows).all()
+
+
+def test_torchscript_graph_is_not_pinned_to_its_tracing_device(tmp_path: Path) -> None:
+    """No device constant in the traced graph: the file runs wherever it is loaded (e.g. traced on CPU, run on
+    a GPU)."""
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    path = export(ckpt, "torchscript", tmp_path / "m.torchscript").path
+    graph = str(load_torchscript(path, torch.device("cpu")).inlined_graph)
+    assert 'value="cpu"' not in graph and "Device" not in graph
+
+
+def test_a_trained_model_exports_at_512(overfit_run: tuple[Path, float], tmp_path: Path) -> None:
+    """Decoded sizes of a trained model are hundreds of pixels; its ONNX export passes its check at 512x512."""
+    run, _ = overfit_run
+    summary = export(run / "last.pt", "onnx", tmp_path / "m.onnx", imgsz=(512, 512))
+    assert summary.max_abs_diff < 1e-3
+
+
+def test_export_refuses_an_unsupported_opset_and_its_own_checkpoint(tmp_path: Path) -> None:
+    from fusion_data.errors import ConfigError
+
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    with pytest.raises(ConfigError, match="opsets 11 to 23"):
+        export(ckpt, "onnx", tmp_path / "m.onnx", opset=25)
+    with pytest.raises(ConfigError, match="the checkpoint itself"):
+        export(ckpt, "torchscript", ckpt)
+    assert load_checkpoint(ckpt)["modality"] == "fused"

@@ -175,6 +175,18 @@ def test_all_point_and_voc11_match_brute_force(seed: int) -> None:
         assert ours["per_class"][c]["ap_voc11"] == pytest.approx(brute_voc11(rec, prec), abs=1e-12)
 
 
+def test_voc11_counts_a_recall_of_exactly_three_tenths() -> None:
+    """10 targets: 3 hits, a miss, 7 hits; recall passes 0.3 exactly (VOC's arange(0, 1.1, 0.1) would miss it)."""
+    gts = [np.array([[0, 20 * i, 0, 20 * i + 10, 10] for i in range(10)], float)]
+    rows = [[20 * i, 0, 20 * i + 10, 10, 1 - 0.01 * k, 0] for k, i in enumerate([0, 1, 2])]
+    rows.append([500, 500, 510, 510, 0.96, 0])
+    rows += [[20 * i, 0, 20 * i + 10, 10, 0.9 - 0.01 * k, 0] for k, i in enumerate(range(3, 10))]
+    dets = [np.array(rows, float)]
+    rec, prec, _ = brute_curve(dets, gts, [np.zeros(10, bool)], 0)
+    assert summary(dets, gts, 1)["map_voc11"] == pytest.approx(brute_voc11(rec, prec), abs=1e-12)
+    assert summary(dets, gts, 1)["map_voc11"] == pytest.approx((4 * 1.0 + 7 * 10 / 11) / 11)
+
+
 def test_an_ignored_box_is_neither_true_nor_false_positive() -> None:
     gts = [np.array([[0, 0, 0, 10, 10], [0, 50, 50, 60, 60]], float)]
     dets = [np.array([[0, 0, 10, 10, 0.9, 0], [50, 50, 60, 60, 0.8, 0]], float)]

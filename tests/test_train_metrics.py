@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fusion_train.anchors import kmeans_anchors, mean_best_iou
-from fusion_train.metrics import all_point_ap, iou_matrix, match_class, mean_ap
+from fusion_train.metrics import all_point_ap, match_class, mean_ap
 
 from fusion_data.errors import InputError
 
@@ -153,14 +153,6 @@ def test_random_cases_exercise_every_branch():
         for c in range(3):
             flags_all += ref_match(detections, truths, c)[1]
     assert no_gt and no_det and any(flags_all) and not all(flags_all)
-
-
-def test_iou_matrix():
-    a = np.array([[0, 0, 10, 10], [5, 5, 15, 15]], float)
-    b = np.array([[0, 0, 10, 10], [10, 10, 20, 20], [0, 0, 10, 5]], float)
-    expect = [[ref_iou(x, y) for y in b] for x in a]
-    np.testing.assert_allclose(iou_matrix(a, b), expect)
-    assert iou_matrix(a, b)[0, 2] == 0.5
 
 
 # ----------------------------------------------------------------------------------------------------------

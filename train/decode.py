@@ -37,17 +37,20 @@ def decode(outputs: tuple[torch.Tensor, ...], anchors: torch.Tensor, num_classes
         num_classes: C.
     """
     rows = []
+    if anchors.device != outputs[0].device:  # decided while tracing, so a traced graph holds no device
+        anchors = anchors.to(outputs[0].device)
     for raw, mask, stride in zip(outputs, MASKS, STRIDES):
         p = split_head(raw.float(), num_classes)
-        _, _, gh, gw, _ = p.shape
-        gy, gx = torch.meshgrid(torch.arange(gh, device=raw.device, dtype=torch.float32),
-                                torch.arange(gw, device=raw.device, dtype=torch.float32), indexing="ij")
-        anchor = anchors[list(mask)].to(raw.device, torch.float32).view(1, len(mask), 1, 1, 2)
+        # cell indices and anchors built from the input tensor, not from device or size constants, so a
+        # traced (TorchScript) or exported graph runs on any device and at any input size
+        ones = torch.ones_like(p[0, 0, :, :, 0])
+        gy, gx = ones.cumsum(0) - 1, ones.cumsum(1) - 1
+        anchor = anchors[mask[0]:mask[-1] + 1].view(1, len(mask), 1, 1, 2)  # (the masks are contiguous)
         # the strides are constants (inputs are multiples of 32), so an exported graph keeps any input size
         cx = (gx + p[..., 0].sigmoid()) * stride
         cy = (gy + p[..., 2].sigmoid()) * stride
-        wh = torch.exp(p[..., [4, 6]].clamp(max=20.0)) * anchor
-        sigmas = p[..., [1, 3, 5, 7]].sigmoid()
+        wh = torch.exp(p[..., 4:7:2].clamp(max=20.0)) * anchor  # mu_w, mu_h (slices, not index tensors)
+        sigmas = p[..., 1:8:2].sigmoid()
         rest = p[..., 8:].sigmoid()
         rows.append(torch.cat([cx[..., None], cy[..., None], wh, sigmas, rest], -1).flatten(1, 3))
     return torch.cat(rows, 1)

@@ -23,8 +23,11 @@ ONNX uses PyTorch's TorchScript-based exporter, which writes the opset asked
 for; the dynamo exporter may silently write another (it stays at 18). The
 file's declared opset is checked after export, ``onnx.checker`` runs, and
 onnxruntime is compared with PyTorch on a random input: an export that
-misses the tolerance (max absolute difference 1e-4; TorchScript 1e-5; for
-``half`` 5e-2 plus 1 % of the value) is an error and nothing is written.
+misses the tolerance is an error and nothing is written. The raw heads must
+agree to 1e-4 (TorchScript 1e-5); the decoded output, whose sizes in pixels
+are exp() of the heads, to 1e-4 plus 1e-6 of the value; ``half`` models to
+5e-2 plus 1 % (against float16 PyTorch; the difference to the float32
+checkpoint is reported too).
 """
 
 from __future__ import annotations
@@ -51,6 +54,9 @@ EXPORT_VERSION = 1
 TOLERANCE = {"onnx": 1e-4, "torchscript": 1e-5}
 HALF_TOLERANCE = 5e-2
 HALF_RTOL = 1e-2
+DECODED_RTOL = 1e-6
+#: Opsets the TorchScript-based exporter writes (11: CumSum, used by the decoding's cell grid).
+MIN_OPSET, MAX_OPSET = 11, 23
 DECODED_COLUMNS = ("cx", "cy", "w", "h", "sigma_x", "sigma_y", "sigma_w", "sigma_h", "objectness")
 
 
@@ -77,6 +83,7 @@ class ExportSummary:
     max_abs_diff: float
     tolerance: float
     rtol: float
+    fp32_diff: float  # to the float32 checkpoint (equals max_abs_diff unless half)
     metadata: dict
 
 
@@ -109,8 +116,8 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
 
     Raises:
         InputError: the checkpoint is unreadable.
-        ConfigError: an unknown format, an input size not a multiple of 32,
-            half precision on a device without it.
+        ConfigError: an unknown format or opset, an input size not a multiple of 32, an output
+            path that is the checkpoint.
         StateError: the exported model does not reproduce PyTorch within the tolerance, or the
             exporter wrote another opset than asked.
     """
@@ -123,6 +130,10 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
         raise ConfigError(f"--imgsz {size[0]}x{size[1]}: both sides must be positive multiples of 32")
     suffix = {"onnx": ".onnx", "torchscript": ".torchscript"}[fmt]
     path = Path(out) if out is not None else checkpoint.with_suffix(suffix)
+    if path.resolve() == checkpoint.resolve():
+        raise ConfigError(f"--out {path}: that is the checkpoint itself; choose another file")
+    if fmt == "onnx" and not MIN_OPSET <= opset <= MAX_OPSET:
+        raise ConfigError(f"--opset {opset}: this exporter writes opsets {MIN_OPSET} to {MAX_OPSET}")
     dev = torch.device(device)
     dtype = torch.float16 if half else torch.float32
     model = model_from_checkpoint(ckpt).to(dev, dtype)
@@ -131,12 +142,17 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
     channels = len(MODALITY_CHANNELS[ckpt["modality"]])
     gen = torch.Generator().manual_seed(0)
     example = torch.rand(2, channels, h, w, generator=gen).to(dev, dtype)
-    meta = metadata(ckpt, size, fmt, opset if fmt == "onnx" else None, dynamic, raw_only, half, checkpoint)
+    meta = metadata(ckpt, size, fmt, opset if fmt == "onnx" else None, dynamic or fmt == "torchscript", raw_only,
+                    half, checkpoint)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with torch.no_grad():
             reference = [t.float().cpu().numpy() for t in wrapper(example)]
+            fp32 = reference
+            if half:  # how far float16 moves the outputs from the float32 checkpoint (reported, not bounded)
+                full = ExportedDetector(model_from_checkpoint(ckpt).to(dev), raw_only).eval()
+                fp32 = [t.cpu().numpy() for t in full(example.float())]
         if fmt == "onnx":
             _export_onnx(wrapper, example, tmp, opset, dynamic, meta)
             outputs = _run_onnx(tmp, example.cpu().numpy())
@@ -145,15 +161,22 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
             outputs = _run_torchscript(tmp, example, dev)
         diff = max(float(np.abs(a - b).max()) for a, b in zip(reference, outputs))
         tol = HALF_TOLERANCE if half else TOLERANCE[fmt]
-        # float16 carries 11 bits: its coordinates in pixels round to about 1/1000 of their size
-        rtol = HALF_RTOL if half else 0.0
-        if not all((np.abs(a - b) <= tol + rtol * np.abs(a)).all() for a, b in zip(reference, outputs)):
-            raise StateError(f"{path}: the exported model differs from PyTorch by up to {diff:.3g} (tolerance "
-                             f"{tol:g}{f' + {rtol:g} x |value|' if rtol else ''}); nothing written")
+        # The raw heads are held to the absolute tolerance. Decoded widths and heights are exp() of them
+        # times the anchor, in pixels, so their float32 rounding grows with their size: the decoded output
+        # may also differ by 1e-6 of its value (float16: 1 %, its 11 bits round a 100-pixel size to 1/16).
+        rtol = HALF_RTOL if half else DECODED_RTOL
+        for name, a, b in zip(meta["outputs"], reference, outputs):
+            allowed = tol + (rtol * np.abs(a) if name == "detections" or half else 0.0)
+            if not (np.abs(a - b) <= allowed).all():
+                raise StateError(f"{path}: the exported model's {name} differs from PyTorch by up to "
+                                 f"{float(np.abs(a - b).max()):.3g} (tolerance {tol:g}"
+                                 f"{f' + {rtol:g} x |value|' if name == 'detections' or half else ''}); "
+                                 "nothing written")
+        fp32_diff = max(float(np.abs(a - b).max()) for a, b in zip(fp32, outputs))
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-    return ExportSummary(path, fmt, diff, tol, rtol, meta)
+    return ExportSummary(path, fmt, diff, tol, rtol, fp32_diff, meta)
 
 
 def _export_onnx(wrapper: nn.Module, example: torch.Tensor, path: Path, opset: int, dynamic: bool,
@@ -167,8 +190,13 @@ def _export_onnx(wrapper: nn.Module, example: torch.Tensor, path: Path, opset: i
             {0: "batch", 2: f"{n}_h", 3: f"{n}_w"} if dynamic else {0: "batch"})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter announces its deprecation
-        torch.onnx.export(wrapper, (example,), str(path), opset_version=opset, input_names=["images"],
-                          output_names=names, dynamic_axes=axes, dynamo=False, do_constant_folding=True)
+        try:
+            torch.onnx.export(wrapper, (example,), str(path), opset_version=opset, input_names=["images"],
+                              output_names=names, dynamic_axes=axes, dynamo=False, do_constant_folding=True)
+        except RuntimeError as err:
+            if "opset" in str(err).lower():
+                raise ConfigError(f"--opset {opset}: {str(err).strip().splitlines()[-1][:200]}") from None
+            raise
     proto = onnx.load(str(path))
     declared = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None)
     if declared != opset:
@@ -229,7 +257,18 @@ def read_torchscript_metadata(extra: str, path: Path) -> dict:
     """The fusion metadata stored beside a TorchScript module."""
     if not extra:
         raise InputError(f"{path}: a TorchScript file without fusion metadata (not exported by fusion export)")
-    return _check_meta(path, json.loads(extra))
+    try:
+        raw = json.loads(extra)
+    except json.JSONDecodeError as err:
+        raise InputError(f"{path}: damaged fusion metadata ({err})") from None
+    if not isinstance(raw, dict):
+        raise InputError(f"{path}: damaged fusion metadata (not a mapping)")
+    return _check_meta(path, raw)
+
+
+#: Metadata keys a consumer needs, and their types.
+REQUIRED_META = {"classes": list, "modality": str, "imgsz": list, "normalization": dict, "anchors": list,
+                 "outputs": list}
 
 
 def _check_meta(path: Path, raw: dict) -> dict:
@@ -244,4 +283,10 @@ def _check_meta(path: Path, raw: dict) -> dict:
     if meta.get("format_version") != EXPORT_VERSION:
         raise InputError(f"{path}: export format version {meta.get('format_version')}, this fusion reads "
                          f"version {EXPORT_VERSION}")
+    bad = [k for k, t in REQUIRED_META.items() if not isinstance(meta.get(k), t)]
+    if bad:
+        raise InputError(f"{path}: fusion metadata without a valid {', '.join(bad)}")
+    if meta["modality"] not in MODALITY_CHANNELS or len(meta["anchors"]) != 9:
+        raise InputError(f"{path}: fusion metadata with modality {meta['modality']!r} and {len(meta['anchors'])} "
+                         "anchors (expected fused, rgb or xyz, and nine)")
     return meta

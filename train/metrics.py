@@ -49,16 +49,6 @@ COCO_RECALLS = np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1, en
 TP, FP, DROPPED = 1, 0, 2
 
 
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of (N, 4) and (M, 4) corner boxes."""
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.clip(rb - lt, 0, None).prod(-1)
-    area_a = np.clip(a[:, 2:] - a[:, :2], 0, None).prod(-1)
-    area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(-1)
-    return inter / np.maximum(area_a[:, None] + area_b[None] - inter, 1e-12)
-
-
 @numba.njit(cache=True)
 def _iou(a: np.ndarray, b: np.ndarray, crowd: bool) -> float:
     """IoU of detection ``a`` and ground truth ``b``; of a crowd region: the share of ``a`` inside ``b``."""
@@ -77,7 +67,7 @@ def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.nda
                   gt_start: np.ndarray, gt_end: np.ndarray, thresholds: np.ndarray, coco: bool) -> np.ndarray:
     """Flags (T, N) of detections sorted by (image, score desc); ground truth sorted by image (ignored last)."""
     n, t_count = det_boxes.shape[0], thresholds.shape[0]
-    flags = np.zeros((t_count, n), np.int8)
+    flags = np.full((t_count, n), FP, np.int8)
     taken = np.zeros((t_count, gt_boxes.shape[0]), np.bool_)
     for d in range(n):
         img = det_image[d]
@@ -187,9 +177,13 @@ def all_point_ap(recall: np.ndarray, precision: np.ndarray) -> float:
 
 
 def voc11_ap(recall: np.ndarray, precision: np.ndarray) -> float:
-    """VOC 2007's 11-point AP: the mean over t = 0, 0.1, ..., 1 of the best precision at recall >= t."""
+    """VOC 2007's 11-point AP: the mean over t = 0, 0.1, ..., 1 of the best precision at recall >= t.
+
+    The points are exact tenths (``k / 10``): a recall of exactly 0.3 counts at t = 0.3. (VOC's own code and
+    py-faster-rcnn step with ``arange(0, 1.1, 0.1)``, whose 0.30000000000000004 misses it.)
+    """
     return float(np.mean([precision[recall >= t].max() if (recall >= t).any() else 0.0
-                          for t in np.linspace(0, 1, 11)]))
+                          for t in np.arange(11) / 10]))
 
 
 def coco101_ap(curve: Curve) -> float:

@@ -41,7 +41,7 @@ def model_rows(model: GaussianYOLOv3, amp: bool = False) -> Callable[[torch.Tens
 
 @torch.no_grad()
 def predict(rows_of: Callable[[torch.Tensor], torch.Tensor], data: DetectionDataset, batch: int = 8,
-            conf: float = 0.005, nms: float = 0.45, workers: int = 0,
+            conf: float = 0.005, nms: float = 0.45, workers: int = 0, max_det: int = 300,
             progress: str | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Yields ``(index, detections)`` for every sample of ``data`` (which must not augment).
 
@@ -57,7 +57,7 @@ def predict(rows_of: Callable[[torch.Tensor], torch.Tensor], data: DetectionData
 
         loader = tqdm(loader, desc=progress, unit="batch", leave=False, dynamic_ncols=True)
     for images, indices in loader:
-        for det, index in zip(postprocess(rows_of(images), conf, nms), indices):
+        for det, index in zip(postprocess(rows_of(images), conf, nms, max_det), indices):
             det = det.float().cpu().numpy().astype(np.float64)
             det[:, :4] = data.letterbox(index).to_image(det[:, :4])
             yield index, det
