@@ -57,11 +57,16 @@ class DemoPreset:
     augment: dict = field(default_factory=dict)
 
 
+NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
+
 PRESETS = {
     "quick": DemoPreset("quick", {"train": 2.0, "val": 1.0, "test": 1.5}, 10, "nano", (128, 96), 3, 8, 0.003,
-                        "adam", 3),
+                        "adam", 3, augment=NO_AUGMENT),
+    # no augmentation: at this budget (about 600 steps of the nano model) flips and zooms cost more than they
+    # give. Val mAP-50 (%) of the fused model on this dataset at epoch 8: none 28.9 (of a 16-epoch run),
+    # flips only 6.6 and zoom + shift only 0.9 (8-epoch runs), all default augmentations 0.01 (16 epochs)
     "default": DemoPreset("default", {"train": 8.0, "val": 3.0, "test": 5.0}, 20, "nano", (320, 192), 16, 8,
-                          0.003, "adam", 4),
+                          0.002, "adam", 4, augment=NO_AUGMENT),
     "full": DemoPreset("full", {"train": 120.0, "val": 30.0, "test": 40.0}, 40, "full", (512, 512), 100, 16, 0.001,
                        "sgd", 1),
 }
