@@ -2,8 +2,9 @@
 
 Stages, each a line on the terminal with its time:
 
-1. synthesise recordings of GL, LL, CD and GL-D, separate ones (own seed,
-   own flight) for train, val and test, as the paper's independent test set;
+1. synthesise recordings of GL, LL, CD and GL-D in each of the four scene
+   layouts, separate ones (own seeds, own flight) for train, val and test,
+   as the paper's independent test set;
 2. build the RGBXYZ dataset (split by recording);
 3. train the fused, vision-only and LiDAR-only models the same way;
 4. evaluate the three on the test split: Table III;
@@ -33,6 +34,9 @@ SPLITS = ("train", "val", "test")
 #: Flights per split: the test set is flown differently from the training set.
 FLIGHTS = {"train": "square", "val": "circle", "test": "line"}
 MODALITIES = ("rgb", "xyz", "fused")
+LAYOUTS = ("field", "street", "forest", "hangar")
+#: Shortest recording: enough for the accumulation's pre-roll and a few frames.
+MIN_SECONDS = 1.0
 PAPER_LINE = ("Paper (Table III, smooth / gamma 0.1 column for fused): vision-only 84.64 / 94.29 / 39.61 / 80.66 / "
               "76.09, LiDAR-only 98.68 / 98.74 / 99.00 / 98.76 / 89.6, fused 98.51 / 97.59 / 99.86 / 98.50 / 94.6 "
               "(GL / LL / CD / SUM / GL-D+SUM).")
@@ -133,15 +137,19 @@ def synthesize_recordings(folder: Path, preset: DemoPreset, recordings: list, pr
     made = 0
     for i, subset in enumerate(SUBSETS):
         for j, split in enumerate(SPLITS):
-            path = folder / f"{subset.lower()}-{split}.bag"
-            recordings.append((subset, split, path))
-            if path.exists() and truth_path(path).exists():
-                continue
-            cfg = SynthConfig(scenario=subset, flight=FLIGHTS[split], duration_s=preset.seconds[split],
-                              seed=100 + 10 * i + j, image="jpeg")
-            synthesize(cfg, path, overwrite=True, progress=progress)
-            made += 1
-    seconds = sum(preset.seconds.values()) * len(SUBSETS)
+            # every split flies in every scene layout (own seeds, own placements): a model that has seen one
+            # scene per subset does not generalise to another (measured: near 0 mAP on unseen layouts)
+            for k, layout in enumerate(LAYOUTS):
+                path = folder / f"{subset.lower()}-{split}-{layout}.bag"
+                recordings.append((subset, split, path))
+                if path.exists() and truth_path(path).exists():
+                    continue
+                cfg = SynthConfig(scenario=subset, flight=FLIGHTS[split], seed=1000 + 100 * i + 10 * j + k,
+                                  duration_s=max(preset.seconds[split] / len(LAYOUTS), MIN_SECONDS), image="jpeg",
+                                  world={"layout": layout})
+                synthesize(cfg, path, overwrite=True, progress=progress)
+                made += 1
+    seconds = sum(max(v / len(LAYOUTS), MIN_SECONDS) * len(LAYOUTS) for v in preset.seconds.values()) * len(SUBSETS)
     return f"{len(recordings)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
 
 
