@@ -2,9 +2,9 @@
 
 Stages, each a line on the terminal with its time:
 
-1. synthesise recordings of GL, LL, CD and GL-D in each of the four scene
-   layouts, separate ones (own seeds, own flight) for train, val and test,
-   as the paper's independent test set;
+1. synthesise recordings of GL, LL, CD and GL-D in each scene layout of the
+   preset (all four but for ``quick``), separate ones (own seeds, own flight)
+   for train, val and test, as the paper's independent test set;
 2. build the RGBXYZ dataset (split by recording);
 3. train the fused, vision-only and LiDAR-only models the same way;
 4. evaluate the three on the test split: Table III;
@@ -34,7 +34,6 @@ SPLITS = ("train", "val", "test")
 #: Flights per split: the test set is flown differently from the training set.
 FLIGHTS = {"train": "square", "val": "circle", "test": "line"}
 MODALITIES = ("rgb", "xyz", "fused")
-LAYOUTS = ("field", "street", "forest", "hangar")
 #: Shortest recording: enough for the accumulation's pre-roll and a few frames.
 MIN_SECONDS = 1.0
 PAPER_LINE = ("Paper (Table III, smooth / gamma 0.1 column for fused): vision-only 84.64 / 94.29 / 39.61 / 80.66 / "
@@ -59,13 +58,14 @@ class DemoPreset:
     method: str = "discretized"
     gamma: float = 0.1
     augment: dict = field(default_factory=dict)
+    layouts: tuple[str, ...] = ("field", "street", "forest", "hangar")
 
 
 NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
 
 PRESETS = {
     "quick": DemoPreset("quick", {"train": 2.0, "val": 1.0, "test": 1.5}, 10, "nano", (128, 96), 3, 8, 0.003,
-                        "adam", 3, augment=NO_AUGMENT),
+                        "adam", 3, augment=NO_AUGMENT, layouts=("field",)),
     # no augmentation: at this budget (about 600 steps of the nano model) flips and zooms cost more than they
     # give. Val mAP-50 (%) of the fused model on this dataset at epoch 8: none 28.9 (of a 16-epoch run),
     # flips only 6.6 and zoom + shift only 0.9 (8-epoch runs), all default augmentations 0.01 (16 epochs)
@@ -137,19 +137,21 @@ def synthesize_recordings(folder: Path, preset: DemoPreset, recordings: list, pr
     made = 0
     for i, subset in enumerate(SUBSETS):
         for j, split in enumerate(SPLITS):
-            # every split flies in every scene layout (own seeds, own placements): a model that has seen one
-            # scene per subset does not generalise to another (measured: near 0 mAP on unseen layouts)
-            for k, layout in enumerate(LAYOUTS):
+            # every split flies in each of the preset's scene layouts (own seeds, own placements): a model that
+            # has seen one scene per subset does not generalise to another (measured: near 0 mAP on unseen ones)
+            for k, layout in enumerate(preset.layouts):
                 path = folder / f"{subset.lower()}-{split}-{layout}.bag"
                 recordings.append((subset, split, path))
                 if path.exists() and truth_path(path).exists():
                     continue
                 cfg = SynthConfig(scenario=subset, flight=FLIGHTS[split], seed=1000 + 100 * i + 10 * j + k,
-                                  duration_s=max(preset.seconds[split] / len(LAYOUTS), MIN_SECONDS), image="jpeg",
+                                  duration_s=max(preset.seconds[split] / len(preset.layouts), MIN_SECONDS),
+                                  image="jpeg",
                                   world={"layout": layout})
                 synthesize(cfg, path, overwrite=True, progress=progress)
                 made += 1
-    seconds = sum(max(v / len(LAYOUTS), MIN_SECONDS) * len(LAYOUTS) for v in preset.seconds.values()) * len(SUBSETS)
+    n = len(preset.layouts)
+    seconds = sum(max(v / n, MIN_SECONDS) * n for v in preset.seconds.values()) * len(SUBSETS)
     return f"{len(recordings)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
 
 
