@@ -456,6 +456,14 @@ bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, 
 app.add_typer(bench, name="bench")
 
 
+def _echo_json(meta: dict, rows: list, **extra: object) -> None:
+    """A benchmark's ``--json`` output: its settings, its rows (dataclasses) and any extra keys."""
+    import dataclasses
+    import json
+
+    typer.echo(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows], **extra}, indent=1))
+
+
 def _single_thread() -> None:
     """Pin numpy's BLAS and OpenCV to one thread (before numpy is first imported)."""
     import os
@@ -474,8 +482,6 @@ def bench_preprocess(
 ) -> None:
     """The paper's Table I on this machine: pc_pre per up-sampling method, one thread."""
     _single_thread()
-    import dataclasses
-    import json
     import os
     import platform
 
@@ -489,7 +495,7 @@ def bench_preprocess(
     if as_json:
         meta = {"k": k, "kernel": kernel, "repeats": repeats, "seed": seed, "machine": platform.processor()
                 or platform.machine(), "cpus": os.cpu_count(), "threads": 1, "peak_memory_mb": peak}
-        typer.echo(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        _echo_json(meta, rows)
         return
     typer.echo(f"pc_pre, k = {k} scans, l = {kernel}, 672x376, synthetic Mid-40 frame; {repeats} runs per method, "
                "median (IQR), one thread")
@@ -521,11 +527,8 @@ def bench_ingest(
             recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
         rows = run_read_bench(recording, topic, repeats=repeats)
     if as_json:
-        import dataclasses
-        import json
 
-        typer.echo(json.dumps({"meta": {"topic": topic, "repeats": repeats},
-                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        _echo_json({"topic": topic, "repeats": repeats}, rows)
         return
     typer.echo(f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
                "page cache warm")
@@ -573,11 +576,9 @@ def bench_build(
             agree = label_agreement(recordings[0], the_rig, cfg, the_rig.topics.target_pose, folder=Path(tmp))
         if as_json:
             import dataclasses
-            import json
 
-            typer.echo(json.dumps({"meta": {"k": k, "repeats": repeats, "recordings": len(recordings)},
-                                   "rows": [dataclasses.asdict(r) for r in rows],
-                                   "labels": dataclasses.asdict(agree) if agree else None}, indent=1))
+            _echo_json({"k": k, "repeats": repeats, "recordings": len(recordings)}, rows,
+                       labels=dataclasses.asdict(agree) if agree else None)
             return
         typer.echo(f"build-dataset of {len(recordings)} recording(s), k = {k}, {cfg.method} gamma {cfg.gamma}, "
                    f"l = {cfg.kernel}, 672x376; median of {repeats}")
@@ -607,8 +608,6 @@ def bench_model(
 ) -> None:
     """Forward latency per modality, fp32 and bf16 autocast (and ONNX Runtime), next to the paper's 322.58 ms on a
     Xavier NX."""
-    import dataclasses
-    import json
 
     from fusion_train.benchmark import format_latency_table, model_latency, onnx_latency
     from fusion_train.config import ModelConfig
@@ -623,8 +622,7 @@ def bench_model(
     if onnx:
         rows += [onnx_latency(cfg, _imgsz(imgsz), m, repeats=repeats, threads=threads) for m in modalities.split(",")]
     if as_json:
-        typer.echo(json.dumps({"meta": {"threads": threads, "repeats": repeats, "device": device},
-                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        _echo_json({"threads": threads, "repeats": repeats, "device": device}, rows)
         return
     typer.echo(f"batch-1 forward, {cfg.name} model, {device}, {threads} threads; median of {repeats} after 3 warm-ups")
     typer.echo(format_latency_table(rows))
@@ -645,8 +643,6 @@ def bench_train(
 ) -> None:
     """Training images/s per model on random inputs, and the data loader's images/s on a dataset (from disk with
     each worker count, and from memory)."""
-    import dataclasses
-    import json
     import tempfile
 
     from fusion_train.benchmark import format_throughput_table, loader_throughput, train_throughput
@@ -681,8 +677,7 @@ def bench_train(
         rows += [loader_throughput(dataset, size, batch, w) for w in counts]
         rows.append(loader_throughput(dataset, size, batch, 0, cached=True))
     if as_json:
-        typer.echo(json.dumps({"meta": {"threads": threads, "steps": steps, "device": device, "amp": amp},
-                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        _echo_json({"threads": threads, "steps": steps, "device": device, "amp": amp}, rows)
         return
     typer.echo(f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
                f"median of {steps}; loader: augmented training batches from {dataset.name if dataset else '-'}")
@@ -697,8 +692,6 @@ def bench_eval(
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """AP computation time against pycocotools on the same synthetic detections."""
-    import dataclasses
-    import json
 
     from fusion_eval.benchmark import format_metric_table, run_metric_bench
 
@@ -710,8 +703,7 @@ def bench_eval(
         raise ConfigError("bench eval compares with pycocotools: pip install pycocotools") from None
     rows = run_metric_bench(images, per_image, repeats)
     if as_json:
-        typer.echo(json.dumps({"meta": {"images": images, "per_image": per_image, "repeats": repeats},
-                               "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
+        _echo_json({"images": images, "per_image": per_image, "repeats": repeats}, rows)
         return
     typer.echo(f"{images} images, {per_image} detections each, one class; median of {repeats} (pycocotools once)")
     typer.echo(format_metric_table(rows))

@@ -208,11 +208,11 @@ def _write_examples(folder: Path, ds: Dataset, data: DetectionDataset, dets: lis
     folder.mkdir(parents=True, exist_ok=True)
     for subset in sorted(set(subset_of.tolist())):
         idx = np.nonzero(subset_of == subset)[0]
-        errors = np.array([_errors(dets[i], truths[i]) for i in idx])
-        order = idx[np.argsort(errors, kind="stable")]
+        errors = {int(i): _errors(dets[i], truths[i]) for i in idx}
+        order = sorted(errors, key=errors.get)  # stable: ties keep the dataset's order
         picks = [("best", i) for i in order[:n]] + [("worst", i) for i in order[::-1][:n] if i not in order[:n]]
         for kind, i in picks:
             bgr, _, _ = load_raw(ds, data.rows[i])
-            caption = f"{subset} {kind}: {data.rows[i].id} ({_errors(dets[i], truths[i])} errors at score 0.25)"
+            caption = f"{subset} {kind}: {data.rows[i].id} ({errors[i]} errors at score 0.25)"
             img = annotate(bgr, truths[i], dets[i], ds.classes, EXAMPLE_THRESHOLD, caption)
             write_png(folder / f"{subset}_{kind}_{data.rows[i].id}.png", img)
