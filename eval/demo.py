@@ -194,11 +194,34 @@ def build_demo_dataset(dataset: Path, preset: DemoPreset, recordings: list, prog
 
 def train_models(folder: Path, dataset: Path, preset: DemoPreset, device: str, runs: dict, progress: bool,
                  say: Callable[[str], None], modalities: tuple[str, ...] = MODALITIES) -> str:
-    """Train (or finish training) one model per modality into ``folder/<modality>``; fill ``runs``.
+    """Train (or finish training) one model per modality into ``folder/<modality>``; fill ``runs``."""
+    jobs = [TrainJob(modality, dataset, modality, folder / modality) for modality in modalities]
+    runs.update({job.modality: job.run for job in jobs})
+    best = train_jobs(jobs, preset, device, progress, say)
+    parts = [f"{m} (done before)" if best[m] == "done" else f"{m} {best[m]}" for m in modalities]
+    return f"{preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs each: " + \
+        ", ".join(parts)
 
-    On a CPU the models train at the same time, one process each with an equal share of the cores: a small
-    model does not keep two threads busy (measured on 2 cores at 320x192: one process with 2 threads 49
-    images/s, two single-threaded processes 36 images/s each). On a GPU they train one after another.
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One model to train: a name for the terminal, its dataset, modality and run folder."""
+
+    name: str
+    dataset: Path
+    modality: str
+    run: Path
+
+
+def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: bool,
+               say: Callable[[str], None]) -> dict[str, str]:
+    """Train (or finish) every job with the preset's settings; returns per job name its best val mAP-50 (%) or
+    ``done`` for runs that had finished before.
+
+    On a CPU the models train at the same time, one process each with an equal share of the cores (as many
+    processes as jobs up to one more than the cores, else one per core; each holds its own sample cache): a
+    small model does not keep two threads busy (measured on 2 cores at 320x192: one process with 2 threads
+    49 images/s, two single-threaded processes 36 images/s each). On a GPU they train one after another.
     """
     from fusion_train.checkpoint import load_checkpoint
     from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
@@ -210,37 +233,33 @@ def train_models(folder: Path, dataset: Path, preset: DemoPreset, device: str, r
                       lr=preset.lr, burn_in=1000 if preset.optimizer == "sgd" else 50,
                       schedule="step" if preset.optimizer == "sgd" else "cosine", val_every=preset.val_every,
                       augment=AugmentConfig(**preset.augment))
-    todo: list[str] = []
-    for modality in modalities:
-        runs[modality] = folder / modality
-        last = runs[modality] / "last.pt"
-        if not (last.is_file() and load_checkpoint(last)["epoch"] >= cfg.epochs):
-            todo.append(modality)
-    lines = {m: f"{m} (done before)" for m in modalities if m not in todo}
+    todo = [j for j in jobs if not ((j.run / "last.pt").is_file()
+                                    and load_checkpoint(j.run / "last.pt")["epoch"] >= cfg.epochs)]
+    best = {j.name: "done" for j in jobs if j not in todo}
 
-    def finished(modality: str, summary: object) -> None:
-        best = summary.best_map50
-        lines[modality] = f"{modality} {best * 100:.1f}" if best is not None else modality
-        say(f"      {modality}: {summary.epochs} epochs in {summary.seconds:.0f} s, best val mAP-50 "
-            + (f"{best * 100:.2f}" if best is not None else "-"))
+    def finished(job: TrainJob, summary: object) -> None:
+        value = summary.best_map50
+        best[job.name] = f"{value * 100:.1f}" if value is not None else "-"
+        say(f"      {job.name}: {summary.epochs} epochs in {summary.seconds:.0f} s, best val mAP-50 "
+            + (f"{value * 100:.2f}" if value is not None else "-"))
 
+    cpus = _cpu_count()
     if device.startswith("cuda") or len(todo) < 2:
-        for modality in todo:
-            finished(modality, _train_one(dataset, modality, model_cfg, cfg, runs[modality], device, progress, None))
+        for job in todo:
+            finished(job, _train_one(job, model_cfg, cfg, device, progress, None))
     else:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        threads = max(1, _cpu_count() // len(todo))
+        processes = len(todo) if len(todo) <= cpus + 1 else cpus
+        threads = max(1, cpus // processes)
         cpu_cfg = cfg.model_copy(update={"workers": 0})
-        say(f"      {', '.join(todo)} at the same time, {threads} thread(s) each")
-        with ProcessPoolExecutor(len(todo), mp_context=multiprocessing.get_context("spawn")) as pool:
-            jobs = {pool.submit(_train_one, dataset, m, model_cfg, cpu_cfg, runs[m], device, False, threads): m
-                    for m in todo}
-            for job in as_completed(jobs):
-                finished(jobs[job], job.result())
-    return f"{model_cfg.name} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs each: " + \
-        ", ".join(lines[m] for m in modalities)
+        say(f"      {len(todo)} models, {processes} at a time, {threads} thread(s) each")
+        with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_train_one, j, model_cfg, cpu_cfg, device, False, threads): j for j in todo}
+            for future in as_completed(futures):
+                finished(futures[future], future.result())
+    return best
 
 
 def _cpu_count() -> int:
@@ -249,16 +268,16 @@ def _cpu_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _train_one(dataset: Path, modality: str, model_cfg: object, cfg: object, run: Path, device: str,
-               progress: bool, threads: int | None) -> object:
-    """Train one run (continuing it from its last.pt when there is one); a process of its own when ``threads``."""
+def _train_one(job: TrainJob, model_cfg: object, cfg: object, device: str, progress: bool,
+               threads: int | None) -> object:
+    """Train one job (continuing its run from last.pt when there is one); a process of its own when ``threads``."""
     import torch
     from fusion_train.trainer import train
 
     if threads is not None:
         torch.set_num_threads(threads)
-    return train(dataset, modality, model_cfg, cfg, run, device=device, resume=(run / "last.pt").is_file(),
-                 progress=progress, say=lambda _: None)
+    return train(job.dataset, job.modality, model_cfg, cfg, job.run, device=device,
+                 resume=(job.run / "last.pt").is_file(), progress=progress, say=lambda _: None)
 
 
 def evaluate_models(folder: Path, dataset: Path, runs: dict, device: str, results: list, progress: bool) -> str:

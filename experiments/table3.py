@@ -22,15 +22,17 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from fusion_eval.demo import PRESETS, build_demo_dataset, evaluate_models, synthesize_recordings, train_models
+from fusion_eval.demo import PRESETS, TrainJob, build_demo_dataset, evaluate_models, synthesize_recordings, train_jobs
 from fusion_eval.table import table, to_markdown
 from fusion_train.trainer import resolve_device
 
-#: Sizes: ``cpu`` finishes in about an hour on a 2-core CPU; ``gpu`` is the paper's model and input.
+#: Sizes: ``cpu`` finishes in about an hour on a 2-core CPU (the demo's settings with 1.7x the training
+#: flights, twice the test flights and 24 epochs); ``gpu`` is the paper's model and input.
 SIZES = {
-    "cpu": replace(PRESETS["default"], name="table3-cpu", seconds={"train": 10.0, "val": 3.0, "test": 5.0},
-                   epochs=14, val_every=7),
+    "cpu": replace(PRESETS["default"], name="table3-cpu", seconds={"train": 40.0, "val": 6.0, "test": 16.0},
+                   epochs=24),
     "gpu": replace(PRESETS["full"], name="table3-gpu"),
+    "smoke": replace(PRESETS["quick"], name="table3-smoke"),  # a minute: the tests' check that the script runs
 }
 BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
           "gamma=1": ("discretized", 1.0)}
@@ -49,17 +51,19 @@ def main() -> int:
     t0 = time.perf_counter()
     recordings: list = []
     print(synthesize_recordings(out / "recordings", preset, recordings, False), flush=True)
-    runs: dict[str, dict[str, Path]] = {}
-    results: list[dict] = []
+    datasets: dict[str, Path] = {}
     for name, (method, gamma) in BUILDS.items():
+        datasets[name] = out / "datasets" / name
         build = replace(preset, method=method, gamma=gamma)
-        dataset = out / "datasets" / name
-        print(f"{name}: {build_demo_dataset(dataset, build, recordings, False)}", flush=True)
-        modalities = ("rgb", "xyz", "fused") if name == "smooth" else ("fused",)
-        runs[name] = {}
-        print("  " + train_models(out / "runs" / name, dataset, build, device, runs[name], False,
-                                  lambda line: print(line, flush=True), modalities), flush=True)
-        evaluate_models(out / "eval" / name, dataset, runs[name], device, results, False)
+        print(f"{name}: {build_demo_dataset(datasets[name], build, recordings, False)}", flush=True)
+    # vision-only does not depend on the up-sampling: rgb and xyz train on the smooth dataset only
+    jobs = [TrainJob(f"{name} {modality}", datasets[name], modality, out / "runs" / name / modality)
+            for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
+    train_jobs(jobs, preset, device, False, lambda line: print(line, flush=True))
+    results: list[dict] = []
+    for name in BUILDS:
+        runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
+        evaluate_models(out / "eval" / name, datasets[name], runs, device, results, False)
     parts = table(results)
     ours = to_markdown(*parts)
     paper = ["| test subset | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER)]

@@ -1,0 +1,34 @@
+"""experiments/table3.py end to end at its smoke size: four builds, six models, the paper's table beside ours."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "table3.py"
+
+
+@pytest.mark.slow
+def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path) -> None:
+    out = tmp_path / "table3"
+    r = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu"],
+                       capture_output=True, text=True, check=False, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    text = (out / "table3.md").read_text()
+    ours, paper = text.split("Paper (Table III):")
+    header = ours.strip().splitlines()[2]
+    assert header == ("| test subset | vision-only | LiDAR-only | fused (smooth) | fused (gamma=0.1) | "
+                      "fused (gamma=0.2) | fused (gamma=1) |")
+    rows = [line.split("|")[1].strip() for line in ours.strip().splitlines()[4:9]]
+    assert rows == ["GL", "LL", "CD", "SUM", "GL-D+SUM"]
+    assert "| CD | 39.61 | 99.00 | 99.86 |" in paper
+    for name in ("smooth", "gamma=0.1", "gamma=0.2", "gamma=1"):
+        assert (out / "eval" / name / "fused" / "results.json").is_file()
+    assert sorted(p.name for p in (out / "eval" / "smooth").iterdir()) == ["fused", "rgb", "xyz"]
+    # a finished experiment is not redone: the second run trains nothing
+    again = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu"],
+                           capture_output=True, text=True, check=False, timeout=600)
+    assert again.returncode == 0 and "epochs in" not in again.stdout
