@@ -29,8 +29,13 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fusion_data.errors import StateError
+
+if TYPE_CHECKING:
+    from fusion_train.config import ModelConfig, TrainConfig
+    from fusion_train.trainer import TrainSummary
 
 SUBSETS = ("GL", "LL", "CD", "GL-D")
 SPLITS = ("train", "val", "test")
@@ -220,8 +225,8 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
 
     On a CPU the models train at the same time, one process each with an equal share of the cores (as many
     processes as jobs up to one more than the cores, else one per core; each holds its own sample cache): a
-    small model does not keep two threads busy (measured on 2 cores at 320x192: one process with 2 threads
-    49 images/s, two single-threaded processes 36 images/s each). On a GPU they train one after another.
+    small model does not keep two threads busy (nano at 320x192 on 2 cores: one process with 2 threads trains
+    49 images/s, three single-threaded processes 66 together). On a GPU they train one after another.
     """
     from fusion_train.checkpoint import load_checkpoint
     from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
@@ -237,7 +242,7 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
                                     and load_checkpoint(j.run / "last.pt")["epoch"] >= cfg.epochs)]
     best = {j.name: "done" for j in jobs if j not in todo}
 
-    def finished(job: TrainJob, summary: object) -> None:
+    def finished(job: TrainJob, summary: TrainSummary) -> None:
         value = summary.best_map50
         best[job.name] = f"{value * 100:.1f}" if value is not None else "-"
         say(f"      {job.name}: {summary.epochs} epochs in {summary.seconds:.0f} s, best val mAP-50 "
@@ -249,16 +254,16 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
             finished(job, _train_one(job, model_cfg, cfg, device, progress, None))
     else:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         processes = len(todo) if len(todo) <= cpus + 1 else cpus
         threads = max(1, cpus // processes)
         cpu_cfg = cfg.model_copy(update={"workers": 0})
-        say(f"      {len(todo)} models, {processes} at a time, {threads} thread(s) each")
-        with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_train_one, j, model_cfg, cpu_cfg, device, False, threads): j for j in todo}
-            for future in as_completed(futures):
-                finished(futures[future], future.result())
+        say(f"      {len(todo)} models, {processes} at a time, {threads} thread{'s' * (threads > 1)} each")
+        # leaving the block terminates the pool: a job that fails stops the others at once (each run resumes)
+        with multiprocessing.get_context("spawn").Pool(processes) as pool:
+            args = [(j, model_cfg, cpu_cfg, device, False, threads) for j in todo]
+            for job, summary in pool.imap_unordered(_train_job, args):
+                finished(job, summary)
     return best
 
 
@@ -268,8 +273,13 @@ def _cpu_count() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _train_one(job: TrainJob, model_cfg: object, cfg: object, device: str, progress: bool,
-               threads: int | None) -> object:
+def _train_job(args: tuple) -> tuple[TrainJob, TrainSummary]:
+    """:func:`_train_one` for a process pool: one argument in, the job and its summary out."""
+    return args[0], _train_one(*args)
+
+
+def _train_one(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: str, progress: bool,
+               threads: int | None) -> TrainSummary:
     """Train one job (continuing its run from last.pt when there is one); a process of its own when ``threads``."""
     import torch
     from fusion_train.trainer import train
@@ -328,7 +338,10 @@ def _report(out: Path, dataset: Path, preset: DemoPreset, results: list, stages:
     for r in results:
         modality = r["model"]["modality"]
         lines += [f"### {modality}", "", f"![precision-recall](eval/{modality}/pr/SUM.png)", ""]
-        examples = sorted((out / "eval" / modality / "examples").glob("*.png"))[:4]
-        lines += [f"![{e.stem}]({e.relative_to(out)})" for e in examples] + [""]
+        folder = out / "eval" / modality / "examples"
+        for subset in SUBSETS:  # per subset its best and its worst image (fewest and most errors)
+            picks = [next(iter(sorted(folder.glob(f"{subset}_{kind}_*.png"))), None) for kind in ("best", "worst")]
+            lines += [" ".join(f"![{e.stem}]({e.relative_to(out)})" for e in picks if e is not None)]
+        lines += [""]
     (out / "README.md").write_text("\n".join(lines), encoding="utf-8")
     return f"{out / 'README.md'}, {out / 'table.md'}, preview and figures"
