@@ -6,17 +6,17 @@ Stages, each a line on the terminal with its time:
    preset (all four but for ``quick``), separate ones (own seeds, own
    placements) for train, val and test, as the paper's independent test set:
    train flies every flight pattern in every layout, val and test one
-   pattern per layout (:func:`flights_of`);
+   pattern per layout (:func:`recording_plan`);
 2. build the RGBXYZ dataset (split by recording);
 3. train the fused, vision-only and LiDAR-only models the same way (on a CPU
-   in parallel processes, see :func:`train_models`);
+   in parallel processes, see :func:`train_jobs`);
 4. evaluate the three on the test split: Table III;
 5. write the report folder: README.md with the table and every setting,
    precision-recall curves, the dataset's preview mosaic, example detections.
 
 A stage whose output is complete is not redone, so a killed demo continues
 where it stopped. Sizes (:data:`PRESETS`): ``quick`` is the smoke path
-(minutes, shows that the chain works, not accuracy); ``default`` finishes
+(under a minute, shows that the chain works, not accuracy); ``default`` finishes
 in about a quarter of an hour on a 2-core CPU with the nano model at
 320x192; ``full`` is the paper's setting (the full model at 512x512, for a
 GPU).
@@ -39,9 +39,10 @@ if TYPE_CHECKING:
 
 SUBSETS = ("GL", "LL", "CD", "GL-D")
 SPLITS = ("train", "val", "test")
-#: The detector's flight patterns. Training flies all of them in each layout: with one pattern per split
-#: (square / circle / line) the fused model scored 43 % mAP-50 on val and 7 % on test, with all four in training
-#: 31 % on the same test recordings (EXPERIMENTS.md); the views and backgrounds, not the boxes, differed.
+#: The detector's flight patterns (all of ``fusion_data.synth``'s). Training flies all of them in each layout:
+#: trained on square flights only, the fused model reached 38 % best val mAP-50 (circle flights) and 7 % on the
+#: test (line) flights; trained on all four, 31 % on the same test recordings (EXPERIMENTS.md). The views and
+#: backgrounds differed, not the boxes.
 FLIGHT_PATTERNS = ("square", "circle", "line", "hover")
 MODALITIES = ("rgb", "xyz", "fused")
 #: Shortest recording: enough for the accumulation's pre-roll and a few frames.
@@ -76,8 +77,8 @@ NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturat
 PRESETS = {
     "quick": DemoPreset("quick", {"train": 4.0, "val": 1.0, "test": 1.5}, 10, "nano", (128, 96), 3, 8, 0.003,
                         "adam", 3, augment=NO_AUGMENT, layouts=("field",)),
-    # no augmentation: at this budget (about 1,700 steps of the nano model) flips and zooms cost more than they
-    # give. Val mAP-50 (%) of the fused model at epoch 8 of a smaller dataset: none 28.9 (of a 16-epoch run),
+    # no augmentation: measured at about 600 steps of the nano model (an earlier, smaller default), flips and
+    # zooms cost more than they give. Val mAP-50 (%) of the fused model at epoch 8: none 28.9 (of a 16-epoch run),
     # flips only 6.6 and zoom + shift only 0.9 (8-epoch runs), all default augmentations 0.01 (16 epochs)
     "default": DemoPreset("default", {"train": 24.0, "val": 6.0, "test": 8.0}, 20, "nano", (320, 192), 16, 8,
                           0.002, "adam", 2, augment=NO_AUGMENT),
@@ -96,7 +97,8 @@ class DemoSummary:
     total_seconds: float
 
 
-def _check_out(out: Path, preset: DemoPreset) -> None:
+def claim_folder(out: Path, preset: DemoPreset) -> None:
+    """Create ``out`` for a run of ``preset``, refusing a folder that holds a run of another size."""
     marker = out / "demo.json"
     if marker.is_file():
         old = json.loads(marker.read_text())
@@ -111,7 +113,7 @@ def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress:
              say: Callable[[str], None] = print) -> DemoSummary:
     """Run every stage (see the module docstring) into ``out``."""
     out = Path(out)
-    _check_out(out, preset)
+    claim_folder(out, preset)
     stages: dict[str, float] = {}
     t_all = time.perf_counter()
 
@@ -137,47 +139,71 @@ def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress:
     return DemoSummary(out, table_md[0], stages, total)
 
 
+@dataclass(frozen=True)
+class PlannedRecording:
+    """One recording of a demo: what it shows, how it flies, its seed and its length."""
+
+    subset: str
+    split: str
+    layout: str
+    flight: str
+    seed: int
+    seconds: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.subset.lower()}-{self.split}-{self.layout}-{self.flight}"
+
+
+def recording_plan(preset: DemoPreset) -> list[PlannedRecording]:
+    """Every recording of a demo size, each with its own seed.
+
+    Every split flies in each of the preset's scene layouts: a model that has seen one scene per subset does not
+    generalise to another (measured: near 0 mAP on unseen ones). Train flies every flight pattern in every
+    layout; val and test fly one pattern per layout, rotated over the layouts so that val and test differ (with
+    four layouts every pattern appears in both).
+    """
+    plan = []
+    for i, subset in enumerate(SUBSETS):
+        for j, split in enumerate(SPLITS):
+            for k, layout in enumerate(preset.layouts):
+                if split == "train":
+                    flights = FLIGHT_PATTERNS
+                else:
+                    flights = (FLIGHT_PATTERNS[(k + (1 if split == "val" else 2)) % len(FLIGHT_PATTERNS)],)
+                for f, flight in enumerate(flights):
+                    plan.append(PlannedRecording(subset, split, layout, flight, 1000 * (i + 1) + 100 * j + 10 * k + f,
+                                                 recording_seconds(preset, split)))
+    return plan
+
+
 def synthesize_recordings(folder: Path, preset: DemoPreset, recordings: list, progress: bool) -> str:
-    """Write the recordings (subset x split) that are missing into ``folder``; append (subset, split, path)."""
+    """Write the recordings of :func:`recording_plan` that are missing into ``folder``; append (subset, split,
+    path) for every one."""
     from fusion_data.synth.config import SynthConfig
     from fusion_data.synth.recorder import synthesize
     from fusion_data.synth.truth import truth_path
 
     folder.mkdir(parents=True, exist_ok=True)
     made = 0
-    for i, subset in enumerate(SUBSETS):
-        for j, split in enumerate(SPLITS):
-            # every split flies in each of the preset's scene layouts (own seeds, own placements): a model that
-            # has seen one scene per subset does not generalise to another (measured: near 0 mAP on unseen ones)
-            for k, layout in enumerate(preset.layouts):
-                flights = flights_of(split, k)
-                for f, flight in enumerate(flights):
-                    path = folder / f"{subset.lower()}-{split}-{layout}-{flight}.bag"
-                    recordings.append((subset, split, path))
-                    if path.exists() and truth_path(path).exists():
-                        continue
-                    cfg = SynthConfig(scenario=subset, flight=flight, seed=1000 * (i + 1) + 100 * j + 10 * k + f,
-                                      duration_s=recording_seconds(preset, split), image="jpeg",
-                                      world={"layout": layout})
-                    synthesize(cfg, path, overwrite=True, progress=progress)
-                    made += 1
-    seconds = sum(recording_seconds(preset, split) * len(preset.layouts) * len(flights_of(split, 0))
-                  for split in SPLITS) * len(SUBSETS)
-    return f"{len(recordings)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
-
-
-def flights_of(split: str, layout_index: int) -> tuple[str, ...]:
-    """The flight patterns of one split in one layout: all for train; one for val and one for test, rotated
-    over the layouts so that val and test differ from each other and every pattern appears."""
-    if split == "train":
-        return FLIGHT_PATTERNS
-    shift = 1 if split == "val" else 2
-    return (FLIGHT_PATTERNS[(layout_index + shift) % len(FLIGHT_PATTERNS)],)
+    plan = recording_plan(preset)
+    for rec in plan:
+        path = folder / f"{rec.name}.bag"
+        recordings.append((rec.subset, rec.split, path))
+        if path.exists() and truth_path(path).exists():
+            continue
+        cfg = SynthConfig(scenario=rec.subset, flight=rec.flight, seed=rec.seed, duration_s=rec.seconds,
+                          image="jpeg", world={"layout": rec.layout})
+        synthesize(cfg, path, overwrite=True, progress=progress)
+        made += 1
+    seconds = sum(rec.seconds for rec in plan)
+    return f"{len(plan)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
 
 
 def recording_seconds(preset: DemoPreset, split: str) -> float:
     """Length of each recording of ``split``: the preset's seconds per subset shared over layouts and flights."""
-    return max(preset.seconds[split] / (len(preset.layouts) * len(flights_of(split, 0))), MIN_SECONDS)
+    flights = len(FLIGHT_PATTERNS) if split == "train" else 1
+    return max(preset.seconds[split] / (len(preset.layouts) * flights), MIN_SECONDS)
 
 
 def build_demo_dataset(dataset: Path, preset: DemoPreset, recordings: list, progress: bool) -> str:
@@ -198,12 +224,12 @@ def build_demo_dataset(dataset: Path, preset: DemoPreset, recordings: list, prog
 
 
 def train_models(folder: Path, dataset: Path, preset: DemoPreset, device: str, runs: dict, progress: bool,
-                 say: Callable[[str], None], modalities: tuple[str, ...] = MODALITIES) -> str:
+                 say: Callable[[str], None]) -> str:
     """Train (or finish training) one model per modality into ``folder/<modality>``; fill ``runs``."""
-    jobs = [TrainJob(modality, dataset, modality, folder / modality) for modality in modalities]
+    jobs = [TrainJob(modality, dataset, modality, folder / modality) for modality in MODALITIES]
     runs.update({job.modality: job.run for job in jobs})
     best = train_jobs(jobs, preset, device, progress, say)
-    parts = [f"{m} (done before)" if best[m] == "done" else f"{m} {best[m]}" for m in modalities]
+    parts = [f"{m} (done before)" if best[m] == "done" else f"{m} {best[m]}" for m in MODALITIES]
     return f"{preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs each: " + \
         ", ".join(parts)
 
@@ -225,11 +251,13 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
 
     On a CPU the models train at the same time, one process each with an equal share of the cores (as many
     processes as jobs up to one more than the cores, else one per core; each holds its own sample cache): a
-    small model does not keep two threads busy (nano at 320x192 on 2 cores: one process with 2 threads trains
-    49 images/s, three single-threaded processes 66 together). On a GPU they train one after another.
+    small model does not keep two threads busy (nano at 320x192 on 2 cores: EXPERIMENTS.md). The first job
+    that fails, Ctrl-C or SIGTERM stops the others at once; every run continues from its last.pt next time.
+    On a GPU the jobs train one after another in this process.
     """
     from fusion_train.checkpoint import load_checkpoint
     from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
+    from fusion_train.trainer import available_cpus
 
     from fusion_data.config import load_model, resolve_preset
 
@@ -248,44 +276,69 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
         say(f"      {job.name}: {summary.epochs} epochs in {summary.seconds:.0f} s, best val mAP-50 "
             + (f"{value * 100:.2f}" if value is not None else "-"))
 
-    cpus = _cpu_count()
     if device.startswith("cuda") or len(todo) < 2:
         for job in todo:
-            finished(job, _train_one(job, model_cfg, cfg, device, progress, None))
-    else:
-        import multiprocessing
+            finished(job, _train_one(job, model_cfg, cfg, device, progress))
+        return best
+    import multiprocessing
+    import signal
+    import threading
+    from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        processes = len(todo) if len(todo) <= cpus + 1 else cpus
-        threads = max(1, cpus // processes)
-        cpu_cfg = cfg.model_copy(update={"workers": 0})
-        say(f"      {len(todo)} models, {processes} at a time, {threads} thread{'s' * (threads > 1)} each")
-        # leaving the block terminates the pool: a job that fails stops the others at once (each run resumes)
-        with multiprocessing.get_context("spawn").Pool(processes) as pool:
-            args = [(j, model_cfg, cpu_cfg, device, False, threads) for j in todo]
-            for job, summary in pool.imap_unordered(_train_job, args):
-                finished(job, summary)
+    cpus = available_cpus()
+    processes = len(todo) if len(todo) <= cpus + 1 else cpus
+    threads = max(1, cpus // processes)
+    say(f"      {len(todo)} models, {processes} at a time, {threads} thread{'s' * (threads > 1)} each")
+    cpu_cfg = cfg.model_copy(update={"workers": 0})
+    # a ProcessPoolExecutor, not a multiprocessing.Pool: a worker killed outright (out of memory) raises
+    # BrokenProcessPool here instead of leaving the pool waiting for ever
+    pool = ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_training_process, initargs=(threads,))
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _exit_on_signal) if main else None
+    try:
+        futures = {pool.submit(_train_one, j, model_cfg, cpu_cfg, device, False): j for j in todo}
+        for future in as_completed(futures):
+            finished(futures[future], future.result())
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        for child in multiprocessing.active_children():
+            child.terminate()
+        raise
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+    pool.shutdown()
     return best
 
 
-def _cpu_count() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+def _exit_on_signal(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
-def _train_job(args: tuple) -> tuple[TrainJob, TrainSummary]:
-    """:func:`_train_one` for a process pool: one argument in, the job and its summary out."""
-    return args[0], _train_one(*args)
+def _training_process(threads: int) -> None:
+    """Set up a training process of the pool: its share of the cores; Ctrl-C is the parent's (it terminates the
+    pool), and on Linux the process ends when the parent dies."""
+    import signal
+    import sys
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        import ctypes
 
-def _train_one(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: str, progress: bool,
-               threads: int | None) -> TrainSummary:
-    """Train one job (continuing its run from last.pt when there is one); a process of its own when ``threads``."""
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    import cv2
     import torch
+
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+def _train_one(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: str,
+               progress: bool) -> TrainSummary:
+    """Train one job, continuing its run from last.pt when there is one."""
     from fusion_train.trainer import train
 
-    if threads is not None:
-        torch.set_num_threads(threads)
     return train(job.dataset, job.modality, model_cfg, cfg, job.run, device=device,
                  resume=(job.run / "last.pt").is_file(), progress=progress, say=lambda _: None)
 
@@ -339,7 +392,7 @@ def _report(out: Path, dataset: Path, preset: DemoPreset, results: list, stages:
         modality = r["model"]["modality"]
         lines += [f"### {modality}", "", f"![precision-recall](eval/{modality}/pr/SUM.png)", ""]
         folder = out / "eval" / modality / "examples"
-        for subset in SUBSETS:  # per subset its best and its worst image (fewest and most errors)
+        for subset in SUBSETS:  # per subset one of its best and one of its worst images (fewest, most errors)
             picks = [next(iter(sorted(folder.glob(f"{subset}_{kind}_*.png"))), None) for kind in ("best", "worst")]
             lines += [" ".join(f"![{e.stem}]({e.relative_to(out)})" for e in picks if e is not None)]
         lines += [""]

@@ -4,13 +4,14 @@ Datasets are built from the same recordings with the smooth (reordered)
 up-sampling and the discretized one at gamma 0.1, 0.2 and 1; vision-only and
 LiDAR-only train on the smooth dataset (vision-only does not depend on the
 up-sampling), one fused model on each dataset. Every model is trained the
-same way and scored on the test split (recordings of their own seeds and
-flights): rows GL, LL, CD, SUM, GL-D+SUM.
+same way and scored on the test split (recordings of their own seeds, see
+``fusion_eval.demo.recording_plan``): rows GL, LL, CD, SUM, GL-D+SUM.
 
-    python experiments/table3.py --out runs/table3 [--size cpu] [--device auto]
+    python experiments/table3.py --out runs/table3 [--size cpu|gpu|smoke] [--device auto]
 
-Stages that finished are not redone (rerun the same command after a kill).
-Prints the table next to the paper's and writes it to OUT/table3.md.
+Stages that finished are not redone (rerun the same command after a kill);
+a folder that holds a run of another size is refused. Prints the table next
+to the paper's and writes it to OUT/table3.md.
 """
 
 from __future__ import annotations
@@ -22,9 +23,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from fusion_eval.demo import PRESETS, TrainJob, build_demo_dataset, evaluate_models, synthesize_recordings, train_jobs
+from fusion_eval.demo import (
+    PRESETS,
+    TrainJob,
+    build_demo_dataset,
+    claim_folder,
+    evaluate_models,
+    synthesize_recordings,
+    train_jobs,
+)
 from fusion_eval.table import table, to_markdown
 from fusion_train.trainer import resolve_device
+
+from fusion_data.errors import FusionError
 
 #: Sizes: ``cpu`` finishes in about an hour on a 2-core CPU (the demo's settings with 1.7x the training
 #: flights, twice the test flights and 24 epochs); ``gpu`` is the paper's model and input.
@@ -48,6 +59,7 @@ def main() -> int:
     args = parser.parse_args()
     preset, device = SIZES[args.size], resolve_device(args.device)
     out = args.out
+    claim_folder(out, preset)
     t0 = time.perf_counter()
     recordings: list = []
     print(synthesize_recordings(out / "recordings", preset, recordings, False), flush=True)
@@ -83,4 +95,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except FusionError as e:  # one line, as the CLI prints its errors
+        print(f"table3: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -32,3 +32,7 @@ def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path) 
     again = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu"],
                            capture_output=True, text=True, check=False, timeout=600)
     assert again.returncode == 0 and "epochs in" not in again.stdout
+    # another size into the same folder is refused before anything is written
+    other = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "cpu", "--device", "cpu"],
+                           capture_output=True, text=True, check=False, timeout=600)
+    assert other.returncode == 2 and "another size" in other.stderr and other.stderr.count("\n") == 1

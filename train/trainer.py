@@ -147,12 +147,16 @@ def _init_distributed(device: str) -> tuple[_Dist, torch.device]:
     return _Dist(rank, world, local), dev
 
 
+def available_cpus() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _auto_workers(cfg: TrainConfig, device: torch.device, world: int) -> int:
     """Loader processes per training process: as many as keep a GPU fed; on a small CPU box none."""
     if cfg.workers >= 0:
         return cfg.workers
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    per = cpus // world
+    per = available_cpus() // world
     if device.type == "cuda":
         return max(1, min(8, per - 1))
     return 0 if per <= 2 else min(4, per // 2)
