@@ -253,6 +253,7 @@ def train_jobs(jobs: list[TrainJob], preset: DemoPreset, device: str, progress: 
     processes as jobs up to one more than the cores, else one per core; each holds its own sample cache): a
     small model does not keep two threads busy (nano at 320x192 on 2 cores: EXPERIMENTS.md). The first job
     that fails, Ctrl-C or SIGTERM stops the others at once; every run continues from its last.pt next time.
+    The processes are spawned, so a script that calls this needs the ``if __name__ == "__main__"`` guard.
     On a GPU the jobs train one after another in this process.
     """
     from fusion_train.checkpoint import load_checkpoint
