@@ -527,7 +527,6 @@ def bench_ingest(
             recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
         rows = run_read_bench(recording, topic, repeats=repeats)
     if as_json:
-
         _echo_json({"topic": topic, "repeats": repeats}, rows)
         return
     typer.echo(f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
@@ -608,7 +607,6 @@ def bench_model(
 ) -> None:
     """Forward latency per modality, fp32 and bf16 autocast (and ONNX Runtime), next to the paper's 322.58 ms on a
     Xavier NX."""
-
     from fusion_train.benchmark import format_latency_table, model_latency, onnx_latency
     from fusion_train.config import ModelConfig
     from fusion_train.trainer import resolve_device
@@ -692,7 +690,6 @@ def bench_eval(
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """AP computation time against pycocotools on the same synthetic detections."""
-
     from fusion_eval.benchmark import format_metric_table, run_metric_bench
 
     from fusion_data.errors import ConfigError

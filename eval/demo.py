@@ -47,9 +47,19 @@ FLIGHT_PATTERNS = ("square", "circle", "line", "hover")
 MODALITIES = ("rgb", "xyz", "fused")
 #: Shortest recording: enough for the accumulation's pre-roll and a few frames.
 MIN_SECONDS = 1.0
-PAPER_LINE = ("Paper (Table III, smooth / gamma 0.1 column for fused): vision-only 84.64 / 94.29 / 39.61 / 80.66 / "
-              "76.09, LiDAR-only 98.68 / 98.74 / 99.00 / 98.76 / 89.6, fused 98.51 / 97.59 / 99.86 / 98.50 / 94.6 "
-              "(GL / LL / CD / SUM / GL-D+SUM).")
+#: The paper's Table III, mAP-50 (%) per row of ``fusion_eval.rows.ROWS`` (one fused column: smooth / gamma 0.1).
+PAPER_TABLE3 = {"vision-only": (84.64, 94.29, 39.61, 80.66, 76.09), "LiDAR-only": (98.68, 98.74, 99.00, 98.76, 89.60),
+                "fused (smooth / gamma=0.1)": (98.51, 97.59, 99.86, 98.50, 94.60)}
+
+
+def paper_table_markdown() -> str:
+    """:data:`PAPER_TABLE3` as a Markdown table in the layout of ours."""
+    from fusion_eval.rows import ROWS
+
+    lines = ["| test subset | " + " | ".join(PAPER_TABLE3) + " |", "|---|" + "---|" * len(PAPER_TABLE3)]
+    lines += [f"| {row} | " + " | ".join(f"{v[i]:.2f}" for v in PAPER_TABLE3.values()) + " |"
+              for i, row in enumerate(ROWS)]
+    return "\n".join(lines)
 
 
 @dataclass(frozen=True)
@@ -167,11 +177,7 @@ def recording_plan(preset: DemoPreset) -> list[PlannedRecording]:
     for i, subset in enumerate(SUBSETS):
         for j, split in enumerate(SPLITS):
             for k, layout in enumerate(preset.layouts):
-                if split == "train":
-                    flights = FLIGHT_PATTERNS
-                else:
-                    flights = (FLIGHT_PATTERNS[(k + (1 if split == "val" else 2)) % len(FLIGHT_PATTERNS)],)
-                for f, flight in enumerate(flights):
+                for f, flight in enumerate(_flights(split, k)):
                     plan.append(PlannedRecording(subset, split, layout, flight, 1000 * (i + 1) + 100 * j + 10 * k + f,
                                                  recording_seconds(preset, split)))
     return plan
@@ -200,10 +206,16 @@ def synthesize_recordings(folder: Path, preset: DemoPreset, recordings: list, pr
     return f"{len(plan)} recordings ({made} written now), {seconds:g} s of flight in {folder}"
 
 
+def _flights(split: str, layout_index: int) -> tuple[str, ...]:
+    """The flight patterns of ``split`` in the layout at ``layout_index`` (see :func:`recording_plan`)."""
+    if split == "train":
+        return FLIGHT_PATTERNS
+    return (FLIGHT_PATTERNS[(layout_index + (1 if split == "val" else 2)) % len(FLIGHT_PATTERNS)],)
+
+
 def recording_seconds(preset: DemoPreset, split: str) -> float:
     """Length of each recording of ``split``: the preset's seconds per subset shared over layouts and flights."""
-    flights = len(FLIGHT_PATTERNS) if split == "train" else 1
-    return max(preset.seconds[split] / (len(preset.layouts) * flights), MIN_SECONDS)
+    return max(preset.seconds[split] / (len(preset.layouts) * len(_flights(split, 0))), MIN_SECONDS)
 
 
 def build_demo_dataset(dataset: Path, preset: DemoPreset, recordings: list, progress: bool) -> str:
@@ -375,7 +387,7 @@ def _report(out: Path, dataset: Path, preset: DemoPreset, results: list, stages:
     counts = {sub: {sp: len(ds.select(split=sp, subsets=[sub])) for sp in SPLITS} for sub in SUBSETS}
     lines = [f"# fusion demo ({preset.name})", "",
              "Table III on the synthetic world: mAP-50 (%, darknet's all-point AP) per test subset.", "", md, "",
-             PAPER_LINE, "",
+             "The paper's Table III:", "", paper_table_markdown(), "",
              "## Settings", "",
              (f"- recordings: per subset {preset.seconds['train']:g} s train, {preset.seconds['val']:g} s val, "
               f"{preset.seconds['test']:g} s test, each recording its own seed; train flies "
@@ -394,7 +406,7 @@ def _report(out: Path, dataset: Path, preset: DemoPreset, results: list, stages:
         lines += [f"### {modality}", "", f"![precision-recall](eval/{modality}/pr/SUM.png)", ""]
         folder = out / "eval" / modality / "examples"
         for subset in SUBSETS:  # per subset one of its best and one of its worst images (fewest, most errors)
-            picks = [next(iter(sorted(folder.glob(f"{subset}_{kind}_*.png"))), None) for kind in ("best", "worst")]
+            picks = [min(folder.glob(f"{subset}_{kind}_*.png"), default=None) for kind in ("best", "worst")]
             lines += [" ".join(f"![{e.stem}]({e.relative_to(out)})" for e in picks if e is not None)]
         lines += [""]
     (out / "README.md").write_text("\n".join(lines), encoding="utf-8")

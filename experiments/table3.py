@@ -29,6 +29,7 @@ from fusion_eval.demo import (
     build_demo_dataset,
     claim_folder,
     evaluate_models,
+    paper_table_markdown,
     synthesize_recordings,
     train_jobs,
 )
@@ -47,8 +48,6 @@ SIZES = {
 }
 BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
           "gamma=1": ("discretized", 1.0)}
-PAPER = {"vision-only": [84.64, 94.29, 39.61, 80.66, 76.09], "LiDAR-only": [98.68, 98.74, 99.00, 98.76, 89.6],
-         "fused (smooth / gamma=0.1)": [98.51, 97.59, 99.86, 98.50, 94.6]}
 
 
 def main() -> int:
@@ -78,13 +77,10 @@ def main() -> int:
         evaluate_models(out / "eval" / name, datasets[name], runs, device, results, False)
     parts = table(results)
     ours = to_markdown(*parts)
-    paper = ["| test subset | " + " | ".join(PAPER) + " |", "|---|" + "---|" * len(PAPER)]
-    for i, row in enumerate(("GL", "LL", "CD", "SUM", "GL-D+SUM")):
-        paper.append(f"| {row} | " + " | ".join(f"{v[i]:.2f}" for v in PAPER.values()) + " |")
     wall = time.perf_counter() - t0
     text = "\n".join([
         f"# Table III on the synthetic world ({preset.name})", "", ours, "", "Paper (Table III):", "",
-        "\n".join(paper), "",
+        paper_table_markdown(), "",
         (f"Settings: {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, batch "
          f"{preset.batch}, {preset.optimizer} lr {preset.lr:g}; recordings per subset {preset.seconds}; "
          f"k = {preset.k}."),
