@@ -22,3 +22,12 @@ class ConfigError(FusionError):
 
 class StateError(FusionError):
     """An output already exists, a run cannot resume, or a step ran out of order."""
+
+
+class Interrupted(FusionError):
+    """The user stopped a long job (Ctrl-C or SIGTERM).
+
+    The message says what was kept and how to continue (for example "stopped
+    in epoch 5: runs/x/last.pt holds epoch 4; run the same command with
+    --resume to continue"). The CLI prints it on one line and exits 130.
+    """

@@ -1,0 +1,1 @@
+"""Detector architectures behind one interface, looked up by the model config's ``architecture`` name."""
