@@ -15,18 +15,16 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from fusion_data.camera_models import (
+    CameraModelName,
+    camera_info_distortion,
+    decompose_projection,
+    focal_lengths,
+    intrinsic_matrix,
+    model_problem,
+)
 from fusion_data.config import StrictModel, load_model, resolve_preset
-
-#: Number of parameters of each COLMAP camera model, in COLMAP's order.
-CAMERA_MODEL_PARAMS: dict[str, int] = {
-    "SIMPLE_PINHOLE": 3,  # f, cx, cy
-    "PINHOLE": 4,  # fx, fy, cx, cy
-    "SIMPLE_RADIAL": 4,  # f, cx, cy, k
-    "RADIAL": 5,  # f, cx, cy, k1, k2
-    "OPENCV": 8,  # fx, fy, cx, cy, k1, k2, p1, p2
-    "FULL_OPENCV": 12,  # fx, fy, cx, cy, k1, k2, p1, p2, k3, k4, k5, k6
-    "OPENCV_FISHEYE": 8,  # fx, fy, cx, cy, k1, k2, k3, k4
-}
+from fusion_data.errors import ConfigError
 
 #: How far a configured rotation may be from orthonormal before it is taken for a typo.
 ROTATION_TOLERANCE = 1e-3
@@ -55,11 +53,10 @@ class Frames(StrictModel):
 
 
 class Camera(StrictModel):
-    """Camera model in COLMAP terms (pixel centre of the top-left pixel at (0, 0))."""
+    """Camera model in COLMAP terms (pixel centre of the top-left pixel at (0, 0)); see
+    :mod:`fusion_data.camera_models` for the models and their parameters."""
 
-    model: Literal[
-        "SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV", "OPENCV_FISHEYE"
-    ] = "PINHOLE"
+    model: CameraModelName = "PINHOLE"
     width: int = Field(gt=0)
     height: int = Field(gt=0)
     params: list[float]
@@ -68,12 +65,12 @@ class Camera(StrictModel):
 
     @model_validator(mode="after")
     def _check_params(self) -> Camera:
-        want = CAMERA_MODEL_PARAMS[self.model]
-        if len(self.params) != want:
-            raise ValueError(f"camera model {self.model} takes {want} params, got {len(self.params)}")
+        problem = model_problem(self.model, len(self.params))
+        if problem:
+            raise ValueError(problem)
         if not np.isfinite(self.params).all():
             raise ValueError(f"camera params must be finite numbers, got {self.params}")
-        focal = self.params[:1] if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else self.params[:2]
+        focal = focal_lengths(self.model, self.params)
         if min(focal) <= 0:
             raise ValueError(f"focal lengths must be positive, got {focal}")
         return self
@@ -81,13 +78,7 @@ class Camera(StrictModel):
     @property
     def K(self) -> np.ndarray:
         """3x3 intrinsic matrix."""
-        p = self.params
-        if self.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-            fx = fy = p[0]
-            cx, cy = p[1], p[2]
-        else:
-            fx, fy, cx, cy = p[:4]
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return intrinsic_matrix(self.model, self.params)
 
     @property
     def distortion(self) -> tuple[str, np.ndarray]:
@@ -97,18 +88,7 @@ class Camera(StrictModel):
         (k1, k2, p1, p2, k3, k4, k5, k6) or ``equidistant`` (k1..k4, OpenCV's
         fisheye model); the coefficient vectors are OpenCV's too.
         """
-        p = self.params
-        if self.model in ("SIMPLE_PINHOLE", "PINHOLE"):
-            return "plumb_bob", np.zeros(5)
-        if self.model == "SIMPLE_RADIAL":
-            return "plumb_bob", np.array([p[3], 0.0, 0.0, 0.0, 0.0])
-        if self.model == "RADIAL":
-            return "plumb_bob", np.array([p[3], p[4], 0.0, 0.0, 0.0])
-        if self.model == "OPENCV":
-            return "plumb_bob", np.array([*p[4:8], 0.0])
-        if self.model == "FULL_OPENCV":
-            return "rational_polynomial", np.array(p[4:12])
-        return "equidistant", np.array(p[4:8])
+        return camera_info_distortion(self.model, self.params)
 
 
 class Lidar(StrictModel):
@@ -147,9 +127,7 @@ class Transform(StrictModel):
     @classmethod
     def _check_projection(cls, P: list[list[float]] | None) -> list[list[float]] | None:
         if P is not None:
-            from fusion_data.preprocess.camera import decompose_projection
-
-            decompose_projection(np.asarray(P, dtype=float))  # raises on a bad matrix
+            _decompose(P)  # raises on a bad matrix
         return P
 
     @field_validator("R")
@@ -177,9 +155,7 @@ class Transform(StrictModel):
     def matrix(self) -> np.ndarray:
         """4x4 homogeneous matrix; R is projected onto the nearest rotation (SVD)."""
         if self.P is not None:
-            from fusion_data.preprocess.camera import decompose_projection
-
-            return decompose_projection(np.asarray(self.P, dtype=float))[1]
+            return _decompose(self.P)[1]
         u, _, vt = np.linalg.svd(np.asarray(self.R, dtype=float))
         T = np.eye(4)
         T[:3, :3] = u @ vt
@@ -218,13 +194,20 @@ class Rig(StrictModel):
     def _projection_matches_camera(self) -> Rig:
         P = self.extrinsics.T_cam_lidar.P
         if P is not None:
-            from fusion_data.preprocess.camera import decompose_projection
-
-            K = decompose_projection(np.asarray(P, dtype=float))[0]
+            K = _decompose(P)[0]
             if np.abs(K - self.camera.K).max() > 1e-3 * max(1.0, float(np.abs(self.camera.K).max())):
                 raise ValueError(f"extrinsics.T_cam_lidar.P implies K = {np.round(K, 3).tolist()}, "
                                  f"but the camera has K = {np.round(self.camera.K, 3).tolist()}")
         return self
+
+
+def _decompose(P: list[list[float]]) -> tuple[np.ndarray, np.ndarray]:
+    """K and T of a configured projection matrix; a bad matrix is a ValueError, which pydantic reports
+    with the file and the key."""
+    try:
+        return decompose_projection(P)
+    except ConfigError as err:
+        raise ValueError(str(err)) from err
 
 
 def load_rig(name_or_path: str | Path) -> Rig:

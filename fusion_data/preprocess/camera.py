@@ -1,21 +1,9 @@
-"""Camera models and projection (the paper's eq. 3, with lens distortion).
+"""Projection through a calibrated camera (the paper's eq. 3, with lens distortion).
 
 z [u v 1]^T = K (R_cam_lidar P + t_cam_lidar), then the lens model. Models
-follow COLMAP's names and parameter orders; the pixel convention is OpenCV's
-(the centre of the top-left pixel is (0, 0); a camera calibrated in COLMAP
-has its cx, cy half a pixel larger):
-
-==================  ==========================================  ======================
-model               params                                      distortion
-==================  ==========================================  ======================
-SIMPLE_PINHOLE      f, cx, cy                                   none
-PINHOLE             fx, fy, cx, cy                              none
-SIMPLE_RADIAL       f, cx, cy, k                                1 + k r^2
-RADIAL              f, cx, cy, k1, k2                           1 + k1 r^2 + k2 r^4
-OPENCV              fx, fy, cx, cy, k1, k2, p1, p2              radial + tangential
-FULL_OPENCV         fx, fy, cx, cy, k1, k2, p1, p2, k3..k6      rational radial + tangential
-OPENCV_FISHEYE      fx, fy, cx, cy, k1, k2, k3, k4              equidistant: theta_d(theta)
-==================  ==========================================  ======================
+and their parameters are COLMAP's (:mod:`fusion_data.camera_models`); the
+pixel convention is OpenCV's (the centre of the top-left pixel is (0, 0); a
+camera calibrated in COLMAP has its cx, cy half a pixel larger).
 
 A projection is valid only in front of the camera (z > 0) and within the
 radius where the radial distortion function is still increasing: beyond it
@@ -28,15 +16,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numba
 import numpy as np
 
-from fusion_data.errors import ConfigError, InputError
-from fusion_data.rig import CAMERA_MODEL_PARAMS
+from fusion_data import camera_models
+from fusion_data.errors import ConfigError
 from fusion_data.rig import Camera as CameraConfig
 
-_FISHEYE = "OPENCV_FISHEYE"
 #: The monotonic range is searched up to this normalised radius (about 89.4 degrees off axis).
 _SEARCH_RADIUS = 100.0
 
@@ -58,32 +44,19 @@ class CameraModel:
     """
 
     def __init__(self, model: str, width: int, height: int, params: np.ndarray | list[float]) -> None:
-        if model not in CAMERA_MODEL_PARAMS:
-            raise ConfigError(f"unknown camera model {model!r} (known: {', '.join(CAMERA_MODEL_PARAMS)})")
         params = np.asarray(params, dtype=np.float64)
-        if len(params) != CAMERA_MODEL_PARAMS[model]:
-            raise ConfigError(f"camera model {model} takes {CAMERA_MODEL_PARAMS[model]} params, got {len(params)}")
+        problem = camera_models.model_problem(model, len(params))
+        if problem:
+            raise ConfigError(problem)
         self.model, self.width, self.height, self.params = model, int(width), int(height), params
-        p = params
-        if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
-            self.fx = self.fy = p[0]
-            self.cx, self.cy = p[1], p[2]
-            k = list(p[3:]) + [0.0] * (2 - len(p[3:]))
-            self.radial = np.array([k[0], k[1], 0.0, 0.0, 0.0, 0.0])  # k1..k3 over 1 + k4..k6
+        self.fx, self.fy, self.cx, self.cy = camera_models.pinhole(model, params)
+        d = camera_models.opencv_distortion(model, params)
+        if model == camera_models.FISHEYE:
+            self.radial = np.concatenate([d, np.zeros(2)])  # theta polynomial k1..k4
             self.tangential = np.zeros(2)
         else:
-            self.fx, self.fy, self.cx, self.cy = p[:4]
-            self.radial = np.zeros(6)
-            self.tangential = np.zeros(2)
-            if model == "OPENCV":
-                self.radial[:2] = p[4:6]
-                self.tangential = p[6:8].copy()
-            elif model == "FULL_OPENCV":
-                self.radial[:2] = p[4:6]
-                self.tangential = p[6:8].copy()
-                self.radial[2:6] = p[8:12]
-            elif model == _FISHEYE:
-                self.radial[:4] = p[4:8]  # theta polynomial k1..k4
+            self.radial = d[[0, 1, 4, 5, 6, 7]]  # k1..k3 over 1 + k4..k6
+            self.tangential = d[2:4].copy()
         self.max_radius = self._monotonic_radius()
 
     # -- constructors -----------------------------------------------------------------------
@@ -104,47 +77,19 @@ class CameraModel:
         Raises:
             InputError: an unknown distortion model or coefficient count.
         """
-        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        D = np.asarray(D, dtype=np.float64).ravel()
-        f = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
-        if distortion_model == "plumb_bob" or (distortion_model == "" and not D.any()):
-            if len(D) not in (0, 4, 5, 8):
-                raise InputError(f"{source}: plumb_bob takes 5 coefficients, got {len(D)}")
-            if D[5:].any():
-                raise InputError(f"{source}: plumb_bob has 5 coefficients, but D[5:] = {D[5:].tolist()} is not zero "
-                                 "(use rational_polynomial for 8)")
-            d = np.zeros(8)
-            d[: len(D)] = D
-            if not d[4:].any():
-                if not d.any():
-                    return cls("PINHOLE", width, height, f)
-                return cls("OPENCV", width, height, f + list(d[:4]))
-            return cls("FULL_OPENCV", width, height, f + list(d[:4]) + [d[4], 0.0, 0.0, 0.0])
-        if distortion_model == "rational_polynomial":
-            if len(D) not in (8, 12, 14):
-                raise InputError(f"{source}: rational_polynomial takes 8 coefficients, got {len(D)}")
-            if np.any(D[8:]):
-                raise InputError(f"{source}: thin-prism / tilt coefficients (D[8:]) are not supported")
-            return cls("FULL_OPENCV", width, height, f + list(D[:8]))
-        if distortion_model in ("equidistant", "fisheye"):
-            if len(D) != 4:
-                raise InputError(f"{source}: equidistant takes 4 coefficients, got {len(D)}")
-            return cls(_FISHEYE, width, height, f + list(D))
-        raise InputError(f"{source}: unknown distortion model {distortion_model!r} "
-                         "(known: plumb_bob, rational_polynomial, equidistant)")
+        model, params = camera_models.from_camera_info(distortion_model, D, K, source)
+        return cls(model, width, height, params)
 
     # -- properties ---------------------------------------------------------------------------
     @property
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+        """3x3 intrinsic matrix."""
+        return camera_models.intrinsic_matrix(self.model, self.params)
 
     @property
     def opencv_distortion(self) -> np.ndarray:
         """OpenCV's coefficient vector (cv2.projectPoints, or cv2.fisheye for OPENCV_FISHEYE)."""
-        if self.model == _FISHEYE:
-            return self.radial[:4].copy()
-        k, p = self.radial, self.tangential
-        return np.array([k[0], k[1], p[0], p[1], k[2], k[3], k[4], k[5]])
+        return camera_models.opencv_distortion(self.model, self.params)
 
     # -- distortion -----------------------------------------------------------------------------
     def _radial_factor(self, r2: np.ndarray) -> np.ndarray:
@@ -156,7 +101,7 @@ class CameraModel:
 
     def _distorted_radius(self, r: np.ndarray) -> np.ndarray:
         """Image-side radius as a function of the normalised undistorted radius (radial part only)."""
-        if self.model == _FISHEYE:
+        if self.model == camera_models.FISHEYE:
             th = np.arctan(r)
             t2 = th * th
             k = self.radial
@@ -193,38 +138,14 @@ class CameraModel:
         uv = np.empty((len(p), 2))
         depth = np.empty(len(p))
         valid = np.empty(len(p), np.bool_)
-        _project(p, T, self.fx, self.fy, self.cx, self.cy, self.radial, self.tangential, self.model == _FISHEYE,
-                 self.max_radius, uv, depth, valid)
+        fisheye = self.model == camera_models.FISHEYE
+        _project(p, T, self.fx, self.fy, self.cx, self.cy, self.radial, self.tangential, fisheye, self.max_radius,
+                 uv, depth, valid)
         return Projection(uv, depth, valid)
 
     def in_image(self, uv: np.ndarray) -> np.ndarray:
         """Pixel coordinates inside the image (its pixels span -0.5 .. size - 0.5)."""
         return (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
-
-
-def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Split a 3x4 projection matrix P = K [R | t] (how the authors store LiDAR-to-image) into K and T.
-
-    Returns:
-        K (3, 3) with positive diagonal, and T_cam_lidar (4, 4).
-
-    Raises:
-        ConfigError: P is not a finite 3x4 matrix of rank 3.
-    """
-    P = np.asarray(P, dtype=np.float64)
-    if P.shape != (3, 4) or not np.isfinite(P).all() or np.linalg.matrix_rank(P[:, :3]) < 3:
-        raise ConfigError(f"projection matrix must be a finite 3x4 matrix K[R|t] of rank 3, got shape {P.shape}")
-    if np.linalg.det(P[:, :3]) < 0:  # P is defined up to scale: take the sign with det(K R) > 0
-        P = -P
-    K, R, c, *_ = cv2.decomposeProjectionMatrix(P)
-    # the RQ split may leave negative focal lengths: move the signs into R (det stays +1)
-    S = np.diag(np.sign(np.diag(K)))
-    K, R = K @ S, S @ R
-    K = K / K[2, 2]
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ (c[:3, 0] / c[3, 0])
-    return K, T
 
 
 @numba.njit(cache=True, nogil=True)
