@@ -21,6 +21,7 @@ from rosbags.highlevel import AnyReader
 from fusion_data.ingest.typestore import typestore
 from fusion_data.preprocess.geometry import invert, quat_to_rot
 from fusion_data.rig import load_rig
+from fusion_data.subsets import SUBSETS
 from fusion_data.synth.config import SynthConfig
 from fusion_data.synth.recorder import synthesize
 from fusion_data.synth.truth import load_truth
@@ -94,7 +95,7 @@ def main() -> None:
     args = ap.parse_args()
     tiles = []
     with tempfile.TemporaryDirectory() as tmp:
-        for scenario in ("GL", "LL", "CD", "GL-D"):
+        for scenario in SUBSETS:
             s = synthesize(SynthConfig(scenario=scenario, flight="circle", duration_s=1.2, seed=args.seed),
                            Path(tmp) / f"{scenario}.bag")
             img = frame_with_points(s.path, load_truth(s.truth), frame_index=10)

@@ -22,6 +22,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from fusion_data.errors import ConfigError
+from fusion_data.files import os_error_cause
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -101,7 +102,7 @@ def validate(model: type[M], data: Any, source: str) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(format_validation_error(err, model, source)) from None
+        raise ConfigError(format_validation_error(err, model, source)) from err
 
 
 def load_yaml(path: str | Path) -> Any:
@@ -109,17 +110,17 @@ def load_yaml(path: str | Path) -> Any:
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
+    except FileNotFoundError as err:
+        raise ConfigError(f"{path}: config file not found") from err
     except OSError as err:
-        raise ConfigError(f"{path}: cannot read config file: {err.strerror}") from None
+        raise ConfigError(f"{path}: cannot read config file: {os_error_cause(err)}") from err
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(err, "problem", None) or str(err)
-        raise ConfigError(f"{path}: invalid YAML{where}: {problem}") from None
+        raise ConfigError(f"{path}: invalid YAML{where}: {problem}") from err
 
 
 def load_model(model: type[M], path: str | Path) -> M:

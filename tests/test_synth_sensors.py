@@ -7,6 +7,7 @@ import pytest
 from readback import read_messages
 
 from fusion_data.rig import load_rig
+from fusion_data.subsets import SUBSETS
 from fusion_data.synth.truth import load_truth
 
 RIG = load_rig("bit-mid40-zed2")
@@ -24,7 +25,7 @@ def _reflectivity(path) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def by_scenario(recording):
-    return {sc: recording(format="bag", scenario=sc, seed=2, duration_s=0.6) for sc in ("GL", "LL", "CD", "GL-D")}
+    return {sc: recording(format="bag", scenario=sc, seed=2, duration_s=0.6) for sc in SUBSETS}
 
 
 def test_brightness_orders_good_low_dark(by_scenario):

@@ -1,5 +1,5 @@
 # The paper's detector UAV: Livox Mid-40 + ZED2 (left camera, rectified) + PX4/mavros.
-# Numbers from the authors' public ROS node (DESIGN.md section 5).
+# Numbers from the authors' public ROS node.
 name: bit-mid40-zed2
 description: Livox Mid-40 LiDAR and ZED2 left camera on a PX4 quadrotor (mavros poses)
 

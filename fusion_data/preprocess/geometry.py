@@ -1,8 +1,7 @@
 """Rigid-body geometry on numpy arrays, vectorised over many poses: SE(3), quaternions, interpolation.
 
-Conventions (DESIGN.md section 3): ``T_a_b`` is a 4x4 matrix mapping points
-from frame b into frame a; points are (N, 3) rows; quaternions are in ROS's
-(x, y, z, w) order. Every function accepts a single pose or a stack (..., 4, 4).
+Conventions: ``T_a_b`` is a 4x4 matrix mapping points from frame b into
+frame a; points are (N, 3) rows; quaternions are in ROS's (x, y, z, w) order. Every function accepts a single pose or a stack (..., 4, 4).
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ from typing import Literal
 from pydantic import Field
 
 from fusion_data.config import StrictModel
+from fusion_data.subsets import Subset
 
-Scenario = Literal["GL", "LL", "CD", "GL-D"]
 Flight = Literal["hover", "line", "square", "circle"]
 Format = Literal["bag", "mcap", "db3", "mcap-ros1"]
 
@@ -43,7 +43,7 @@ class Rates(StrictModel):
 class SynthConfig(StrictModel):
     """One synthetic recording."""
 
-    scenario: Scenario = Field("GL", description="lighting subset: GL, LL, CD, or GL-D (distractor only)")
+    scenario: Subset = Field("GL", description="lighting subset: GL, LL, CD, or GL-D (distractor only)")
     flight: Flight = Field("hover", description="detector flight")
     duration_s: float = Field(10.0, gt=0, le=3600)
     seed: int = Field(0, ge=0, lt=2**32)

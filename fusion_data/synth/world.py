@@ -19,13 +19,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fusion_data.subsets import SUBSETS
 from fusion_data.synth.motion import Motion, detector_flight, hovering_uav
 from fusion_data.synth.shapes import Material, Shape
 from fusion_data.synth.textures import GroundTexture, fractal_image
 from fusion_data.synth.uav import model
 
 LAYOUTS = ("field", "street", "forest", "hangar")
-SCENARIOS = ("GL", "LL", "CD", "GL-D")
 FLIGHTS = ("hover", "line", "square", "circle")
 
 
@@ -207,7 +207,7 @@ def _lighting(scenario: str, rng: np.random.Generator, lamp_pos: np.ndarray | No
 def build_world(scenario: str, flight: str, seed: int, layout: str = "auto",
                 look_away_fraction: float = 0.15) -> World:
     """Build the world, lighting and motions for one recording, deterministically from ``seed``."""
-    if scenario not in SCENARIOS:
+    if scenario not in SUBSETS:
         raise ValueError(f"unknown scenario {scenario!r}")
     seq = np.random.SeedSequence(seed)
     r_layout, r_flight, r_uav, r_light, r_tex = (np.random.default_rng(s) for s in seq.spawn(5))
