@@ -1,7 +1,7 @@
 """The dataset layer on disk: XYZ encoding, PNG files, ids, labels, manifests, configs and the reader.
 
 The references are independent of the code under test: the XYZ formula of
-DESIGN.md section 6 computed by hand, PNG files parsed and written with
+the format description computed by hand, PNG files parsed and written with
 zlib/struct here, YOLO and COCO numbers worked out from the pixel-centre
 convention, and a dataset folder written by hand from the format description.
 """
@@ -24,15 +24,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from fusion_data import files
 from fusion_data.config import validate
 from fusion_data.dataset import format as fmt
 from fusion_data.dataset.config import BuildConfig, LabelConfig, SplitConfig
 from fusion_data.dataset.format import (
     decode_xyz,
     encode_xyz,
+    png_damage,
     safe_name,
     sample_id,
-    write_atomic,
     write_png,
 )
 from fusion_data.dataset.labels import Box, parse_yolo, read_coco, read_label_dir, to_yolo_lines
@@ -110,7 +111,7 @@ def write_png_rgb16(path: Path, rgb: np.ndarray) -> None:
 
 
 def ref_encode(c: float) -> int:
-    """DESIGN.md section 6, by hand: v = round(c / 0.01) + 32768 clipped to 1..65535 (ties to either neighbour)."""
+    """The format description, by hand: v = round(c / 0.01) + 32768 clipped to 1..65535 (ties to either neighbour)."""
     return int(min(max(math.floor(c * 100 + 0.5) + 32768, 1), 65535))
 
 
@@ -263,13 +264,13 @@ def test_sample_file_name_fits_the_file_system(tmp_path):
     (tmp_path / f"{sid}.png").write_bytes(b"")
 
 
-def test_write_atomic_replaces_and_leaves_no_temporary(tmp_path):
-    p = tmp_path / "f.bin"
-    write_atomic(p, b"first")
-    p.write_bytes(b"old contents, longer than the new ones")
-    write_atomic(p, b"new")
-    assert p.read_bytes() == b"new"
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["f.bin"]
+def test_write_png_replaces_and_leaves_no_temporary(tmp_path):
+    p = tmp_path / "f.png"
+    write_png(p, np.zeros((4, 5, 3), np.uint8))
+    p.write_bytes(b"old contents, longer than the new ones" * 100)
+    write_png(p, np.full((4, 5, 3), 7, np.uint8))
+    assert (cv2.imread(str(p)) == 7).all()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["f.png"]
 
 
 class _FullDisk:
@@ -287,15 +288,49 @@ class _FullDisk:
         raise OSError(28, "No space left on device")
 
 
-def test_write_atomic_failure_keeps_old_file_and_no_temporary(tmp_path, monkeypatch):
-    p = tmp_path / "f.bin"
+def test_write_png_on_a_full_disk_keeps_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    p = tmp_path / "f.png"
     p.write_bytes(b"old")
     real_open = open
-    monkeypatch.setattr(fmt, "open", lambda *a, **k: _FullDisk(real_open(*a, **k)), raising=False)
-    with pytest.raises(OSError):
-        write_atomic(p, b"new contents")
+    monkeypatch.setattr(files, "open", lambda *a, **k: _FullDisk(real_open(*a, **k)), raising=False)
+    with pytest.raises(OSError, match="No space"):
+        write_png(p, np.zeros((4, 5, 3), np.uint8))
     assert p.read_bytes() == b"old"
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["f.bin"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["f.png"]
+
+
+# -- damaged PNG files, found before libpng sees them ---------------------------------------------------
+
+def _png_bytes() -> bytes:
+    ok, buf = cv2.imencode(".png", np.arange(60, dtype=np.uint8).reshape(4, 5, 3))
+    assert ok
+    return buf.tobytes()
+
+
+def test_png_damage_of_a_whole_file_is_none():
+    assert png_damage(_png_bytes()) is None
+
+
+@pytest.mark.parametrize("cut", [1, 8, 12, 20, 40])
+def test_png_damage_finds_every_truncation(cut):
+    data = _png_bytes()
+    assert "truncated" in png_damage(data[:-cut])
+
+
+def test_png_damage_of_other_files():
+    assert "not a PNG" in png_damage(b"GIF89a" + bytes(40))
+    data = _png_bytes()
+    idat = data.index(b"IDAT") - 4
+    assert "IHDR" in png_damage(data[:8] + data[idat:])  # IHDR dropped
+
+
+def test_read_png_names_the_file_and_the_damage(tmp_path):
+    p = tmp_path / "x.png"
+    p.write_bytes(_png_bytes()[:-30])
+    with pytest.raises(InputError, match=r"x\.png: truncated PNG"):
+        fmt.read_png(p)
+    with pytest.raises(InputError, match=r"missing\.png: cannot read the image: no such file"):
+        fmt.read_png(tmp_path / "missing.png")
 
 
 # -- labels: YOLO ------------------------------------------------------------------------------------------
@@ -734,7 +769,7 @@ def test_build_config_unknown_keys_named():
         validate(BuildConfig, {"splits": {"ratio": [1, 0, 0]}}, "build.yaml")
 
 
-# -- the reader, on a dataset written by hand from DESIGN.md section 6 ------------------------------------------
+# -- the reader, on a dataset written by hand from the format description -----------------------------------
 
 DW, DH = 32, 24
 COLUMNS = ["id", "split", "subset", "source", "stamp_ns", "n_points", "xyz_pixels", "n_boxes", "rgb", "xyz", "label"]
@@ -889,4 +924,39 @@ def test_dataset_reader_bad_label_file(tmp_path):
         ds.load(ds.rows[0])
     os.remove(root / "xyz" / "rec_200.png")
     with pytest.raises(InputError, match="rec_200"):
+        ds.load(ds.rows[1])
+
+
+def test_dataset_reader_missing_label_file(tmp_path):
+    root = tmp_path / "ds"
+    _hand_dataset(root)
+    (root / "labels" / "rec_100.txt").unlink()
+    ds = Dataset(root)
+    with pytest.raises(InputError, match=r"labels/rec_100\.txt: no such label file"):
+        ds.boxes(ds.rows[0])
+
+
+@pytest.mark.parametrize("name", ["labels/rec_100.txt", "dataset.yaml", "samples.csv"])
+def test_dataset_reader_text_file_not_utf8(tmp_path, name):
+    root = tmp_path / "ds"
+    _hand_dataset(root)
+    path = root / name
+    path.write_bytes(path.read_bytes() + b"\n# caf\xe9\n")  # Latin-1, not UTF-8
+    with pytest.raises(InputError, match=f"{name}: the .* is not UTF-8 text") as info:
+        ds = Dataset(root)
+        ds.boxes(ds.rows[0])
+    assert isinstance(info.value.__cause__, UnicodeDecodeError)
+
+
+def test_dataset_reader_truncated_and_wrong_images(tmp_path):
+    root = tmp_path / "ds"
+    _hand_dataset(root)
+    rgb = root / "rgb" / "rec_100.png"
+    rgb.write_bytes(rgb.read_bytes()[:100])
+    ds = Dataset(root)
+    with pytest.raises(InputError, match=r"rgb/rec_100\.png: truncated PNG"):
+        ds.load(ds.rows[0])
+    xyz = root / "xyz" / "rec_200.png"
+    assert cv2.imwrite(str(xyz), np.zeros((DH, DW, 3), np.uint8))  # 8-bit, not the XYZ encoding
+    with pytest.raises(InputError, match=r"xyz/rec_200\.png: expected a 16-bit 3-channel XYZ PNG, got uint8"):
         ds.load(ds.rows[1])

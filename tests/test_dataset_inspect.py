@@ -143,7 +143,8 @@ def test_inspect_empty_dataset(gl_dataset, tmp_path):
     (root / "dataset.yaml").write_text((gl_dataset / "dataset.yaml").read_text())
     (root / "samples.csv").write_text((gl_dataset / "samples.csv").read_text().splitlines()[0] + "\n")
     rep = inspect_dataset(Dataset(root))
-    assert rep.samples == 0 and rep.xyz_coverage == 0 and rep.boxes_with_lidar == 0
+    assert rep.samples == 0 and rep.xyz_coverage == 0 and rep.boxes_with_lidar is None
+    assert "no labelled boxes" in rep.text()
     assert "no samples" in rep.text()
     img = cv2.imread(str(preview(Dataset(root), tmp_path / "e.png")))
     assert img.shape == (188, 672, 3)

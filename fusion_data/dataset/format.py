@@ -1,4 +1,4 @@
-"""The RGBXYZ dataset on disk, format version 1 (DESIGN.md section 6), readable without this code.
+"""The RGBXYZ dataset on disk, format version 1, readable without this code.
 
 ::
 
@@ -20,18 +20,21 @@ folder and may not leave it.
 from __future__ import annotations
 
 import hashlib
-import os
 import re
+import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from fusion_data.errors import InputError
+from fusion_data.files import atomic_write, fs_error
+from fusion_data.subsets import SUBSETS as SUBSETS  # the values of samples.csv's subset column
+
 FORMAT_VERSION = 1
 CHANNELS = ("R", "G", "B", "X", "Y", "Z")
 XYZ_SCALE_M = 0.01
 XYZ_OFFSET = 32768
-SUBSETS = ("GL", "LL", "CD", "GL-D")
 SPLITS = ("train", "val", "test")
 SAMPLE_COLUMNS = ("id", "split", "subset", "source", "stamp_ns", "n_points", "xyz_pixels", "n_boxes",
                   "rgb", "xyz", "label")
@@ -101,7 +104,7 @@ def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     decode to -327.68 m as the formula says.
     """
     valid = (png[..., 0] | png[..., 1] | png[..., 2]) != 0
-    codes = cv2.cvtColor(png, cv2.COLOR_BGR2RGB)
+    codes: np.ndarray = cv2.cvtColor(png, cv2.COLOR_BGR2RGB)  # uint16, as the input
     xyz = np.take(_DECODE, codes)
     partial = valid & (codes.min(axis=2) == 0)
     if partial.any():
@@ -110,20 +113,65 @@ def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write a file under a temporary name, then rename: a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write a file under a temporary name, then rename (:func:`fusion_data.files.atomic_write`)."""
+    atomic_write(path, data)
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
-    """An image (uint8 BGR or uint16) as PNG, atomically."""
+    """An image (uint8 BGR or uint16) as PNG, atomically.
+
+    Raises:
+        ValueError: OpenCV cannot encode the array (not an image).
+        OSError: the file cannot be written (the previous one, if any, is kept).
+    """
     ok, buf = cv2.imencode(".png", image, PNG_PARAMS)
     if not ok:
-        raise OSError(f"{path}: OpenCV could not encode the PNG")
-    write_atomic(path, buf.tobytes())
+        raise ValueError(f"{path}: OpenCV could not encode a {image.dtype} array of shape {image.shape} as PNG")
+    atomic_write(path, buf.tobytes())
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_damage(data: bytes) -> str | None:
+    """What is wrong with the structure of a PNG file's bytes, or ``None`` when nothing is.
+
+    Checks the signature, that IHDR comes first, that every chunk ends inside
+    the file and that the last one is IEND: a truncated or cut file is found
+    here, before libpng, which would print its own line on stderr. Chunk CRCs
+    are not checked (libpng does, while decoding): that would cost as much as a
+    tenth of the decode.
+    """
+    if not data.startswith(_PNG_SIGNATURE):
+        return "not a PNG file (no PNG signature)"
+    pos, first = len(_PNG_SIGNATURE), True
+    while pos + 12 <= len(data):
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        if first and kind != b"IHDR":
+            return "damaged PNG (IHDR is not the first chunk)"
+        end = pos + 12 + length
+        if end > len(data):
+            return f"truncated PNG ({len(data)} bytes; a {kind.decode('latin-1')!r} chunk ends at byte {end})"
+        if kind == b"IEND":
+            return None
+        pos, first = end, False
+    return f"truncated PNG ({len(data)} bytes, no IEND chunk)"
+
+
+def read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """A PNG file decoded by OpenCV (``flags`` as for ``cv2.imread``).
+
+    Raises:
+        InputError: the file is missing or unreadable, truncated or damaged.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as err:
+        raise fs_error(path, err, "cannot read the image") from err
+    damage = png_damage(data)
+    if damage is None:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        if image is not None:
+            return image
+        damage = "damaged PNG (OpenCV cannot decode it)"
+    raise InputError(f"{path}: {damage}")

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from fusion_data.dataset.format import SPLITS, SUBSETS
+from fusion_data.dataset.format import SPLITS, write_png
 from fusion_data.dataset.reader import Dataset, SampleRow
+from fusion_data.files import check_out_file, fs_error
+from fusion_data.subsets import SUBSETS
 
 BOX_WIDTH_BINS = (0, 10, 20, 40, 80, 160, 10_000)
 
@@ -24,7 +27,7 @@ class InspectReport:
     boxes_per_sample: dict[str, int]
     box_widths: dict[str, int]
     xyz_coverage: float  # mean fraction of pixels with XYZ
-    boxes_with_lidar: float  # fraction of boxes with at least one XYZ pixel inside (over the checked samples)
+    boxes_with_lidar: float | None  # fraction of boxes with an XYZ pixel inside (checked samples); None: no boxes
     checked: int  # samples whose XYZ was opened for the box check
     notes: list[str] = field(default_factory=list)
 
@@ -35,17 +38,21 @@ class InspectReport:
         lines.append("")
         lines.append("boxes per sample: " + ", ".join(f"{k}: {v}" for k, v in self.boxes_per_sample.items()))
         lines.append("box width (px):   " + ", ".join(f"{k}: {v}" for k, v in self.box_widths.items()))
-        lines.append(f"LiDAR coverage:   {100 * self.xyz_coverage:.1f} % of pixels have XYZ; "
-                     f"{100 * self.boxes_with_lidar:.1f} % of boxes hold LiDAR pixels (over {self.checked} samples)")
+        if self.boxes_with_lidar is None:
+            in_boxes = "no labelled boxes to check for LiDAR pixels"
+        else:
+            in_boxes = (f"{100 * self.boxes_with_lidar:.1f} % of boxes hold LiDAR pixels "
+                        f"(over {self.checked} samples)")
+        lines.append(f"LiDAR coverage:   {100 * self.xyz_coverage:.1f} % of pixels have XYZ; {in_boxes}")
         lines += self.notes
         return "\n".join(lines)
 
 
 def inspect_dataset(ds: Dataset, max_checked: int = 400) -> InspectReport:
     """Counts and coverage of ``ds``; the LiDAR-in-box check opens at most ``max_checked`` labelled samples."""
-    counts = {sub: {s: 0 for s in SPLITS} for sub in SUBSETS}
+    counts: dict[str, dict[str, int]] = {sub: {s: 0 for s in SPLITS} for sub in SUBSETS}
     per_sample: dict[str, int] = {"0": 0, "1": 0, "2": 0, "3+": 0}
-    widths = {f"{a}-{b}" if b < 10_000 else f"{a}+": 0 for a, b in zip(BOX_WIDTH_BINS[:-1], BOX_WIDTH_BINS[1:])}
+    widths = {f"{a}-{b}" if b < 10_000 else f"{a}+": 0 for a, b in pairwise(BOX_WIDTH_BINS)}
     labels = list(widths)
     coverage = []
     labelled: list[SampleRow] = []
@@ -72,7 +79,7 @@ def inspect_dataset(ds: Dataset, max_checked: int = 400) -> InspectReport:
     if not ds.rows:
         notes.append("the dataset has no samples")
     return InspectReport(ds.root, len(ds.rows), counts, per_sample, widths,
-                         float(np.mean(coverage)) if coverage else 0.0, with_lidar / total if total else 0.0,
+                         float(np.mean(coverage)) if coverage else 0.0, with_lidar / total if total else None,
                          len(checked), notes)
 
 
@@ -86,7 +93,15 @@ def colourise_xyz(xyz: np.ndarray, valid: np.ndarray, max_range: float = 30.0) -
 
 
 def preview(ds: Dataset, path: Path, per_subset: int = 3, scale: float = 0.5) -> Path:
-    """A mosaic: for a few samples of each subset, the RGB image and the colourised XYZ, both with the boxes."""
+    """A mosaic: for a few samples of each subset, the RGB image and the colourised XYZ, both with the boxes.
+
+    Written atomically: a failed write keeps an earlier preview at ``path``.
+
+    Raises:
+        StateError: ``path`` is a folder, or its folder cannot be written (checked before any work).
+        InputError: a sample is damaged, or the file cannot be written (a full disk).
+    """
+    path = check_out_file(path, "preview file")
     tiles = []
     for sub in SUBSETS:
         rows = [r for r in ds.rows if r.subset == sub]
@@ -101,16 +116,16 @@ def preview(ds: Dataset, path: Path, per_subset: int = 3, scale: float = 0.5) ->
             a, b = s.bgr.copy(), colourise_xyz(s.xyz, s.valid)
             for img in (a, b):
                 for box in s.boxes:
-                    cv2.rectangle(img, (int(round(box.x0)), int(round(box.y0))), (int(round(box.x1)),
-                                  int(round(box.y1))), (0, 255, 0), 1)
+                    cv2.rectangle(img, (round(box.x0), round(box.y0)), (round(box.x1), round(box.y1)), (0, 255, 0), 1)
             pair = np.hstack([a, b])
             cv2.putText(pair, f"{sub} {row.id}", (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
             tiles.append(cv2.resize(pair, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA))
     if not tiles:
         tiles = [np.zeros((int(ds.height * scale), int(2 * ds.width * scale), 3), np.uint8)]
     mosaic = np.vstack(tiles)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), mosaic):
-        raise OSError(f"{path}: could not write the preview")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_png(path, mosaic)
+    except OSError as err:
+        raise fs_error(path, err, "cannot write the preview") from err
     return path
