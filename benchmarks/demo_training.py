@@ -4,7 +4,7 @@
 
 DATASET is a demo dataset (``fusion demo`` writes one to runs/demo/dataset). It times
 one model trained in this process with every core, then the three models trained at
-once by ``fusion_eval.demo.train_jobs`` (one process each, with an equal share of the cores),
+once by ``fusion_train.pool.train_jobs`` (one process each, with an equal share of the cores),
 with the demo's default settings and no validation until the last epoch. Wall times
 include loading the sample cache, the processes' start and the last validation.
 """
@@ -14,11 +14,12 @@ from __future__ import annotations
 import argparse
 import shutil
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from fusion_eval.demo import MODALITIES, PRESETS, TrainJob, train_jobs
+from fusion_pipeline.preset import load_preset, train_settings
+from fusion_pipeline.stages import MODALITIES
 from fusion_train.data import read_split
+from fusion_train.pool import TrainJob, train_jobs
 
 from fusion_data.dataset.reader import Dataset
 
@@ -30,13 +31,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("/tmp/demo-training"))
     args = parser.parse_args()
     shutil.rmtree(args.out, ignore_errors=True)
-    preset = replace(PRESETS["default"], epochs=args.epochs, val_every=10**6)
+    settings = train_settings(load_preset("default").replace(epochs=args.epochs, val_every=10**6))
     images = len(read_split(Dataset(args.dataset), "train")) * args.epochs
     t = time.perf_counter()
-    train_jobs([TrainJob("one model", args.dataset, "fused", args.out / "alone")], preset, "cpu", False, print)
+    train_jobs([TrainJob("one model", args.dataset, "fused", args.out / "alone")], *settings, "cpu", False, print)
     one = time.perf_counter() - t
     t = time.perf_counter()
-    train_jobs([TrainJob(m, args.dataset, m, args.out / m) for m in MODALITIES], preset, "cpu", False, print)
+    train_jobs([TrainJob(m, args.dataset, m, args.out / m) for m in MODALITIES], *settings, "cpu", False, print)
     three = time.perf_counter() - t
     print(f"| one model in one process, all cores | {one:.0f} s | {images / one:.1f} images/s |")
     print(f"| three models at once, one process each | {three:.0f} s | {3 * images / three:.1f} images/s together |")

@@ -31,12 +31,15 @@ from fusion_data.synth.scene import Scene
 from fusion_data.synth.shapes import INTERSECT, ray_sphere_candidates
 from fusion_data.synth.world import build_world
 
+#: The file suffix of each recording format (ROS2 bags are folders, without one).
+SUFFIX = {"bag": ".bag", "mcap-ros1": ".mcap"}
+
 
 def _numpy_cast(scene: Scene, o: np.ndarray, d: np.ndarray) -> np.ndarray:
     """The baseline: the static world cast shape by shape with the numpy reference intersections."""
     best = np.full(len(d), np.inf)
     for k, shape in enumerate(scene.shapes):
-        if scene.owner[k] != "world":
+        if shape is None or scene.owner[k] != "world":  # index 0 is the ground plane, not a shape
             continue
         cand = np.nonzero(ray_sphere_candidates(o, d, shape.t, shape.radius))[0]
         if len(cand):
@@ -91,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                     for flight in args.flights.split(","):
                         cfg = SynthConfig(scenario=scen, flight=flight, duration_s=args.duration, seed=args.seed,
                                           format=fmt, image=args.image, world=WorldOptions(layout=layout))
-                        out = Path(tmp) / f"{fmt}-{layout}-{scen}-{flight}{'.bag' if fmt == 'bag' else '.mcap' if fmt == 'mcap-ros1' else ''}"
+                        out = Path(tmp) / f"{fmt}-{layout}-{scen}-{flight}{SUFFIX.get(fmt, '')}"
                         t0 = time.perf_counter()
                         s = synthesize(cfg, out)
                         wall = time.perf_counter() - t0

@@ -5,11 +5,11 @@ up-sampling and the discretized one at gamma 0.1, 0.2 and 1; vision-only and
 LiDAR-only train on the smooth dataset (vision-only does not depend on the
 up-sampling), one fused model on each dataset. Every model is trained the
 same way and scored on the test split (recordings of their own seeds, see
-``fusion_eval.demo.recording_plan``): rows GL, LL, CD, SUM, GL-D+SUM.
+``fusion_pipeline.plan.recording_plan``): rows GL, LL, CD, SUM, GL-D+SUM.
 
     python experiments/table3.py --out runs/table3 [--size cpu|gpu|smoke] [--device auto]
 
-Stages that finished are not redone (rerun the same command after a kill);
+Stages that finished are not redone (rerun the same command after a stop);
 a folder that holds a run of another size is refused. Prints the table next
 to the paper's and writes it to OUT/table3.md.
 """
@@ -17,37 +17,34 @@ to the paper's and writes it to OUT/table3.md.
 from __future__ import annotations
 
 import argparse
+import functools
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from fusion_eval.demo import (
-    PRESETS,
-    TrainJob,
-    build_demo_dataset,
-    claim_folder,
-    evaluate_models,
-    paper_table_markdown,
-    synthesize_recordings,
-    train_jobs,
-)
 from fusion_eval.table import table, to_markdown
+from fusion_pipeline.demo import claim_folder
+from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
+from fusion_pipeline.report import paper_table_markdown
+from fusion_pipeline.stages import build, evaluate, synthesise
+from fusion_train.pool import TrainJob, sigterm_raises, train_jobs
 from fusion_train.trainer import resolve_device
 
-from fusion_data.errors import FusionError
+from fusion_data.errors import FusionError, Interrupted
 
 #: Sizes: ``cpu`` finishes in about an hour on a 2-core CPU (the demo's settings with 1.7x the training
 #: flights, twice the test flights and 24 epochs); ``gpu`` is the paper's model and input.
 SIZES = {
-    "cpu": replace(PRESETS["default"], name="table3-cpu", seconds={"train": 40.0, "val": 6.0, "test": 16.0},
-                   epochs=24),
-    "gpu": replace(PRESETS["full"], name="table3-gpu"),
-    "smoke": replace(PRESETS["quick"], name="table3-smoke"),  # a minute: the tests' check that the script runs
+    "cpu": load_preset("default").replace(name="table3-cpu", seconds={"train": 40.0, "val": 6.0, "test": 16.0},
+                                          epochs=24),
+    "gpu": load_preset("full").replace(name="table3-gpu"),
+    "smoke": load_preset("quick").replace(name="table3-smoke"),  # a minute: the tests' check that the script runs
 }
 BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
           "gamma=1": ("discretized", 1.0)}
+
+say = functools.partial(print, flush=True)
 
 
 def main() -> int:
@@ -56,43 +53,58 @@ def main() -> int:
     parser.add_argument("--size", choices=sorted(SIZES), default="cpu")
     parser.add_argument("--device", default="auto")
     args = parser.parse_args()
-    preset, device = SIZES[args.size], resolve_device(args.device)
-    out = args.out
+    preset, device, out = SIZES[args.size], resolve_device(args.device), args.out
     claim_folder(out, preset)
     t0 = time.perf_counter()
-    recordings: list = []
-    print(synthesize_recordings(out / "recordings", preset, recordings, False), flush=True)
+    try:
+        with sigterm_raises():
+            ours = run(out, preset, device)
+    except (KeyboardInterrupt, Interrupted) as err:
+        raise Interrupted(f"stopped: finished stages and each model's last epoch are kept in {out}; "
+                          "run the same command again to continue") from err
+    text = report(preset, device, ours, time.perf_counter() - t0)
+    (out / "table3.md").write_text(text, encoding="utf-8")
+    print(text)
+    return 0
+
+
+def run(out: Path, preset: DemoPreset, device: str) -> str:
+    """Synthesise, build the four datasets, train the six models and evaluate them; our table in Markdown."""
+    synthesised = synthesise(out / "recordings", preset)
+    say(synthesised.describe())
     datasets: dict[str, Path] = {}
     for name, (method, gamma) in BUILDS.items():
-        datasets[name] = out / "datasets" / name
-        build = replace(preset, method=method, gamma=gamma)
-        print(f"{name}: {build_demo_dataset(datasets[name], build, recordings, False)}", flush=True)
+        built = build(out / "datasets" / name, preset.replace(method=method, gamma=gamma), synthesised.recordings)
+        datasets[name] = built.path
+        say(f"{name}: {built.describe()}")
     # vision-only does not depend on the up-sampling: rgb and xyz train on the smooth dataset only
     jobs = [TrainJob(f"{name} {modality}", datasets[name], modality, out / "runs" / name / modality)
             for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
-    train_jobs(jobs, preset, device, False, lambda line: print(line, flush=True))
+    train_jobs(jobs, *train_settings(preset), device, False, say)
     results: list[dict] = []
     for name in BUILDS:
         runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
-        evaluate_models(out / "eval" / name, datasets[name], runs, device, results, False)
-    parts = table(results)
-    ours = to_markdown(*parts)
-    wall = time.perf_counter() - t0
-    text = "\n".join([
+        results += evaluate(out / "eval" / name, datasets[name], runs, device).results
+    return to_markdown(*table(results))
+
+
+def report(preset: DemoPreset, device: str, ours: str, wall: float) -> str:
+    """table3.md: our table, the paper's, the settings and the machine."""
+    return "\n".join([
         f"# Table III on the synthetic world ({preset.name})", "", ours, "", "Paper (Table III):", "",
         paper_table_markdown(), "",
         (f"Settings: {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, batch "
          f"{preset.batch}, {preset.optimizer} lr {preset.lr:g}; recordings per subset {preset.seconds}; "
          f"k = {preset.k}."),
         f"Machine: {platform.processor() or platform.machine()}, device {device}; wall time {wall / 60:.1f} min.", ""])
-    (out / "table3.md").write_text(text, encoding="utf-8")
-    print(text)
-    return 0
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":  # the training processes are spawned: they import this file
     try:
         sys.exit(main())
-    except FusionError as e:  # one line, as the CLI prints its errors
+    except Interrupted as e:  # one line, as the CLI prints its errors
+        print(f"table3: error: {e}", file=sys.stderr)
+        sys.exit(130)
+    except FusionError as e:
         print(f"table3: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -1,0 +1,16 @@
+# The smoke path: shows in about a minute that the chain works, not accuracy.
+# One scene layout, a tiny input, three epochs, no augmentation.
+name: quick
+seconds: {train: 4.0, val: 1.0, test: 1.5}  # recording per subset and split, shared over layouts and flights
+k: 10
+model: nano
+imgsz: [128, 96]
+epochs: 3
+batch: 8
+lr: 0.003
+optimizer: adam
+val_every: 3
+method: discretized
+gamma: 0.1
+augment: {hflip: 0.0, scale: 0.0, translate: 0.0, hue: 0.0, saturation: 1.0, exposure: 1.0}
+layouts: [field]

@@ -1,0 +1,109 @@
+"""The size of a demo run: a YAML preset of configs/demo (``quick``, ``default``, ``full``) or any file like them.
+
+A preset says how long the recordings of each split are, how the dataset is
+built (k, up-sampling) and how every model is trained (size, input,
+epochs, optimizer). Unknown keys and wrong values are a ConfigError naming the
+file and the key, as for every other config of the project.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import ConfigDict, Field, ValidationError, field_validator
+from pydantic_core import PydanticCustomError
+
+from fusion_data.config import StrictModel, load_model, resolve_preset, validate
+
+if TYPE_CHECKING:
+    from fusion_train.config import ModelConfig, TrainConfig
+
+#: Where the demo presets ship (configs/demo).
+KIND = "demo"
+
+
+class DemoPreset(StrictModel):
+    """How large a demo run is; frozen, so that one run cannot change it under another."""
+
+    model_config = ConfigDict(frozen=True)
+
+    name: str = Field(description="Stored in the run folder: a folder holds runs of one preset only.")
+    seconds: dict[str, float] = Field(description="Recording per subset of each split (train, val, test), "
+                                      "shared over layouts and flights.")
+    k: int = Field(ge=1, description="LiDAR scans accumulated per frame.")
+    model: str = Field(description="Model preset of configs/model (or a path).")
+    imgsz: tuple[int, int] = Field(description="Network input (width, height).")
+    epochs: int = Field(ge=1)
+    batch: int = Field(ge=1)
+    lr: float = Field(gt=0)
+    optimizer: Literal["sgd", "adam"]
+    val_every: int = Field(ge=1, description="Validate every this many epochs (and after the last).")
+    method: Literal["original", "reordered", "discretized"] = "discretized"
+    gamma: float = Field(0.1, gt=0)
+    augment: dict[str, float] = Field(default_factory=dict, description="Augmentations that differ from the "
+                                      "training config's defaults.")
+    layouts: tuple[str, ...] = Field(("field", "street", "forest", "hangar"), min_length=1)
+
+    @field_validator("seconds")
+    @classmethod
+    def _every_split(cls, v: dict[str, float]) -> dict[str, float]:
+        from fusion_data.dataset.format import SPLITS
+
+        if sorted(v) != sorted(SPLITS):
+            raise _invalid(f"seconds for exactly {', '.join(SPLITS)} expected, got {', '.join(v) or 'none'}")
+        if any(s <= 0 for s in v.values()):
+            raise _invalid("recording seconds must be positive")
+        return v
+
+    @field_validator("augment")
+    @classmethod
+    def _known_augmentations(cls, v: dict[str, float]) -> dict[str, float]:
+        from fusion_train.config import AugmentConfig
+
+        try:
+            AugmentConfig.model_validate(v)
+        except ValidationError as err:
+            problems = "; ".join(f"{e['loc'][0]}: " + ("unknown augmentation" if e["type"] == "extra_forbidden"
+                                                        else e["msg"]) for e in err.errors())
+            raise _invalid(f"{problems} (augmentations: {', '.join(AugmentConfig.model_fields)})") from err
+        return v
+
+    @field_validator("layouts")
+    @classmethod
+    def _known_layouts(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        from fusion_data.synth.world import LAYOUTS
+
+        unknown = [layout for layout in v if layout not in LAYOUTS]
+        if unknown:
+            raise _invalid(f"unknown layout {unknown[0]!r} (layouts: {', '.join(LAYOUTS)})")
+        return v
+
+    def replace(self, **changes: Any) -> DemoPreset:
+        """A copy with ``changes``, validated as a loaded preset is."""
+        return validate(DemoPreset, {**self.model_dump(), **changes}, f"preset {self.name}")
+
+
+def _invalid(message: str) -> PydanticCustomError:
+    """A validation error whose message is shown as is (no "Value error," before it)."""
+    return PydanticCustomError("demo_preset", "{message}", {"message": message})
+
+
+def load_preset(name_or_path: str | Path) -> DemoPreset:
+    """A shipped preset by name (``quick``, ``default``, ``full``) or a preset file by path."""
+    return load_model(DemoPreset, resolve_preset(KIND, name_or_path))
+
+
+def train_settings(preset: DemoPreset) -> tuple[ModelConfig, TrainConfig]:
+    """The model and training configs every model of a run of ``preset`` trains with.
+
+    SGD gets darknet's long warm-up and step schedule, Adam a short warm-up and a cosine schedule.
+    """
+    from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
+
+    sgd = preset.optimizer == "sgd"
+    model_cfg = load_model(ModelConfig, resolve_preset("model", preset.model))
+    cfg = TrainConfig(epochs=preset.epochs, batch=preset.batch, imgsz=preset.imgsz, optimizer=preset.optimizer,
+                      lr=preset.lr, burn_in=1000 if sgd else 50, schedule="step" if sgd else "cosine",
+                      val_every=preset.val_every, augment=AugmentConfig(**preset.augment))
+    return model_cfg, cfg

@@ -1,0 +1,145 @@
+"""The stages of the chain to Table III: synthesise, build, train, evaluate; each returns what it made.
+
+A stage whose output is complete is not redone (a recording with its truth
+file, a dataset with its dataset.yaml, a finished run, an evaluation with its
+results.json), so a stopped demo or experiment continues where it stopped.
+Every result says in one line what the stage made (:meth:`describe`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from fusion_pipeline.plan import PlannedRecording, recording_plan
+from fusion_pipeline.preset import DemoPreset, train_settings
+from fusion_train.config import Modality
+from fusion_train.pool import JobResult, Say, TrainJob, train_jobs
+
+from fusion_data.dataset.format import SPLITS
+
+#: The models of a demo: fused, vision-only and LiDAR-only (``fusion_train.config.Modality``).
+MODALITIES: tuple[Modality, ...] = ("rgb", "xyz", "fused")
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A planned recording and the file it is in."""
+
+    planned: PlannedRecording
+    path: Path
+
+
+@dataclass(frozen=True)
+class Synthesised:
+    """The recordings of a plan, and how many of them this run wrote."""
+
+    folder: Path
+    recordings: tuple[Recording, ...]
+    written: int
+
+    def describe(self) -> str:
+        seconds = sum(r.planned.seconds for r in self.recordings)
+        return (f"{len(self.recordings)} recordings ({self.written} written now), {seconds:g} s of flight in "
+                f"{self.folder}")
+
+
+@dataclass(frozen=True)
+class Built:
+    """A dataset and its sample count per split."""
+
+    path: Path
+    samples: dict[str, int]
+
+    def describe(self) -> str:
+        per_split = ", ".join(f"{s} {self.samples[s]}" for s in SPLITS)
+        return f"{sum(self.samples.values())} samples ({per_split}) in {self.path}"
+
+
+@dataclass(frozen=True)
+class Trained:
+    """One run folder per modality and how each job ended."""
+
+    preset: DemoPreset
+    runs: dict[Modality, Path]
+    jobs: tuple[JobResult, ...]
+
+    def describe(self) -> str:
+        p = self.preset
+        parts = [f"{r.job.name} (done before)" if r.summary is None else f"{r.job.name} {r.best}" for r in self.jobs]
+        return f"{p.model} model, {p.imgsz[0]}x{p.imgsz[1]}, {p.epochs} epochs each: " + ", ".join(parts)
+
+
+@dataclass(frozen=True)
+class Evaluated:
+    """The results (``fusion_eval.results``) of every model on the test split."""
+
+    folder: Path
+    results: tuple[dict, ...]
+
+    def describe(self) -> str:
+        return f"{len(self.results)} models on the test split: {self.folder}"
+
+
+def synthesise(folder: Path, preset: DemoPreset, progress: bool = False) -> Synthesised:
+    """Write the recordings of :func:`~fusion_pipeline.plan.recording_plan` that are missing into ``folder``."""
+    from fusion_data.synth.config import SynthConfig
+    from fusion_data.synth.recorder import synthesize
+    from fusion_data.synth.truth import truth_path
+
+    folder.mkdir(parents=True, exist_ok=True)
+    recordings, written = [], 0
+    for planned in recording_plan(preset):
+        path = folder / f"{planned.name}.bag"
+        recordings.append(Recording(planned, path))
+        if path.exists() and truth_path(path).exists():
+            continue
+        cfg = SynthConfig(scenario=planned.subset, flight=planned.flight, seed=planned.seed,
+                          duration_s=planned.seconds, image="jpeg", world={"layout": planned.layout})
+        synthesize(cfg, path, overwrite=True, progress=progress)
+        written += 1
+    return Synthesised(folder, tuple(recordings), written)
+
+
+def build(dataset: Path, preset: DemoPreset, recordings: Sequence[Recording], progress: bool = False) -> Built:
+    """Build the dataset of ``recordings`` (split by recording) with the preset's k, method and gamma, unless it
+    exists."""
+    from fusion_data.dataset.build import build_dataset
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.dataset.manifest import Entry
+    from fusion_data.dataset.reader import Dataset
+    from fusion_data.rig import load_rig
+
+    if not (dataset / "dataset.yaml").is_file():
+        entries = [Entry([r.path], r.planned.subset, r.planned.split, name=r.path.stem) for r in recordings]
+        cfg = BuildConfig(k=preset.k, method=preset.method, gamma=preset.gamma)
+        build_dataset(entries, load_rig("bit-mid40-zed2"), cfg, dataset, overwrite=True, progress=progress)
+    ds = Dataset(dataset)
+    return Built(dataset, {s: len(ds.select(split=s)) for s in SPLITS})
+
+
+def train(folder: Path, dataset: Path, preset: DemoPreset, device: str, progress: bool = False,
+          say: Say = print) -> Trained:
+    """Train (or finish training) one model per modality into ``folder/<modality>``."""
+    jobs = [TrainJob(modality, dataset, modality, folder / modality) for modality in MODALITIES]
+    results = train_jobs(jobs, *train_settings(preset), device, progress, say)
+    return Trained(preset, {job.modality: job.run for job in jobs}, tuple(results))
+
+
+def evaluate(folder: Path, dataset: Path, runs: Mapping[Modality, Path], device: str,
+             progress: bool = False) -> Evaluated:
+    """Evaluate each run's best.pt on the test split into ``folder/<modality>``, unless done before."""
+    from fusion_eval.evaluate import EvalSettings
+    from fusion_eval.evaluate import evaluate as evaluate_model
+    from fusion_eval.results import read_results
+
+    results = []
+    for modality, run in runs.items():
+        target = folder / modality
+        if (target / "results.json").is_file():
+            results.append(read_results(target))
+        else:
+            results.append(evaluate_model(run / "best.pt", dataset, EvalSettings(split="test"), target,
+                                          device=device, progress=progress))
+    return Evaluated(folder, tuple(results))

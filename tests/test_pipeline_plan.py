@@ -1,0 +1,56 @@
+"""The demo's recording plan: every recording its own seed, val and test flights rotated, lengths as planned."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+from fusion_pipeline.plan import FLIGHT_PATTERNS, MIN_SECONDS, recording_plan
+from fusion_pipeline.preset import load_preset
+
+from fusion_data.synth.world import FLIGHTS
+
+PRESETS = ("quick", "default", "full")
+#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan, as the demo has always planned it:
+#: a changed name, seed or length would make other recordings (and other figures) than the published ones.
+PLAN_DIGESTS = {
+    "quick": "7d31f7014269783eb635fce3349e38e81cf756eba0cbac995e30782218b45645",
+    "default": "03f51ebf256608777555a21f066caf0b90420a492427b10810a08ced9076ff36",
+    "full": "e792ea3af3e864dcedf80a0fb2bffcc5c7fbf29dea5262cf0e546d6c70d9d702",
+}
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_the_plan_keeps_its_names_seeds_and_lengths(name: str) -> None:
+    plan = [(r.name, r.seed, r.seconds) for r in recording_plan(load_preset(name))]
+    assert hashlib.sha256(json.dumps(plan).encode()).hexdigest() == PLAN_DIGESTS[name]
+
+
+def test_the_quick_plan_flies_every_pattern_in_train_and_one_in_val_and_test() -> None:
+    plan = recording_plan(load_preset("quick"))
+    gl = [(r.name, r.seed, r.seconds) for r in plan if r.subset == "GL"]
+    assert gl == [("gl-train-field-square", 1000, 1.0), ("gl-train-field-circle", 1001, 1.0),
+                  ("gl-train-field-line", 1002, 1.0), ("gl-train-field-hover", 1003, 1.0),
+                  ("gl-val-field-circle", 1100, 1.0), ("gl-test-field-line", 1200, 1.5)]
+    assert [r.name for r in plan][-1] == "gl-d-test-field-line" and plan[-1].seed == 4200
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_recording_plan_gives_every_recording_its_own_seed_and_rotates_val_and_test_flights(name: str) -> None:
+    preset = load_preset(name)
+    plan = recording_plan(preset)
+    assert sorted(FLIGHT_PATTERNS) == sorted(FLIGHTS)
+    assert len({r.seed for r in plan}) == len(plan) == len({r.name for r in plan})
+    for subset in ("GL", "LL", "CD", "GL-D"):
+        for layout in preset.layouts:
+            flights = {split: [r.flight for r in plan if (r.subset, r.split, r.layout) == (subset, split, layout)]
+                       for split in ("train", "val", "test")}
+            assert sorted(flights["train"]) == sorted(FLIGHT_PATTERNS)
+            assert len(flights["val"]) == len(flights["test"]) == 1 and flights["val"] != flights["test"]
+    if len(preset.layouts) == 4:  # four layouts: every pattern is flown once in val and once in test
+        for split in ("val", "test"):
+            assert sorted(r.flight for r in plan if r.split == split and r.subset == "GL") == sorted(FLIGHTS)
+    for split in ("train", "val", "test"):  # the preset's seconds per subset, unless recordings hit the minimum
+        lengths = [r.seconds for r in plan if r.split == split and r.subset == "GL"]
+        assert sum(lengths) == pytest.approx(max(preset.seconds[split], len(lengths) * MIN_SECONDS))
