@@ -19,10 +19,14 @@ import pytest
 from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import Reader as Ros1Reader
+from rosbags.rosbag1 import Writer as Ros1Writer
+from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import Writer as Ros2Writer
+from rosbags.typesys import Stores, get_typestore
 
 from fusion_data.errors import InputError
 from fusion_data.ingest.decode import CAMERA_TYPES, LIDAR_TYPES, POSE_TYPES, decode_cloud, image_to_bgr
-from fusion_data.ingest.recording import Recording
+from fusion_data.ingest.recording import RECORDING_SUFFIXES, Recording, recording_name
 from fusion_data.rig import load_rig
 from fusion_data.synth.config import SynthConfig
 
@@ -373,6 +377,203 @@ def test_mcap_without_statistics(tmp_path: Path) -> None:
         assert msgs == [f"hello {i}" for i in range(5)]
         assert rec.topics["/chatter"].count == 5
         assert rec.span_ns == (START, START + 4000)
+
+
+# -- names ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name, want", [
+    ("flight.bag", "flight"), ("flight.mcap", "flight"), ("flight.db3", "flight"), ("FLIGHT.BAG", "FLIGHT"),
+    ("flight", "flight"), ("flight.v2.bag", "flight.v2"), ("flight.bag.orig", "flight.bag.orig"),
+])
+def test_recording_name(name: str, want: str) -> None:
+    assert recording_name(Path("/data") / name) == recording_name(f"/data/{name}") == want
+
+
+def test_a_recording_is_named_after_its_first_file(tmp_path: Path) -> None:
+    folder = empty_recording(tmp_path, "db3", with_topic=True)
+    (db3,) = folder.glob("*.db3")
+    for path in (folder, db3):  # the ROS2 bag folder and its bare sqlite3 file
+        with Recording([path]) as rec:
+            assert rec.name == "empty_db3"
+    with Recording([folder], name="given") as rec:
+        assert rec.name == "given"
+
+
+def test_an_unknown_suffix_lists_the_formats(tmp_path: Path) -> None:
+    path = tmp_path / "flight.rosbag"
+    path.write_bytes(b"#ROSBAG V2.0\n")
+    with pytest.raises(InputError) as info:
+        Recording([path])
+    assert str(info.value).startswith(f"{path}: unknown recording format")
+    assert all(suffix in str(info.value) for suffix in RECORDING_SUFFIXES) and "ROS2 bag folder" in str(info.value)
+
+
+# -- recordings without messages ------------------------------------------------------------------------
+def empty_recording(folder: Path, fmt: str, with_topic: bool) -> Path:
+    """A recording of ``fmt`` holding no message (and one topic, or none), written by rosbags or mcap."""
+    from mcap.writer import Writer
+
+    ros2 = get_typestore(Stores.ROS2_HUMBLE)
+    if fmt == "bag":
+        path = folder / "empty.bag"
+        with Ros1Writer(path) as w:
+            if with_topic:
+                w.add_connection("/chatter", "std_msgs/msg/String", typestore=get_typestore(Stores.ROS1_NOETIC))
+    elif fmt == "mcap-ros1":
+        path = folder / "empty.mcap"
+        with open(path, "wb") as f:
+            w = Writer(f)
+            w.start(profile="ros1", library="test")
+            if with_topic:
+                sid = w.register_schema(name="std_msgs/String", encoding="ros1msg", data=b"string data\n")
+                w.register_channel(topic="/chatter", message_encoding="ros1", schema_id=sid)
+            w.finish()
+    else:
+        path = folder / f"empty_{fmt}"
+        plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+        with Ros2Writer(path, version=8, storage_plugin=plugin) as w:
+            if with_topic:
+                w.add_connection("/chatter", "std_msgs/msg/String", typestore=ros2)
+    return path
+
+
+@pytest.mark.parametrize("with_topic", [False, True])
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_recording_without_messages(tmp_path: Path, fmt: str, with_topic: bool) -> None:
+    path = empty_recording(tmp_path, fmt, with_topic)
+    with Recording([path]) as rec:
+        assert rec.span_ns == (0, 0)
+        assert rec.damage == []
+        assert {t: i.count for t, i in rec.topics.items()} == ({"/chatter": 0} if with_topic else {})
+        assert list(rec.messages(rec.topics)) == []
+
+
+def test_an_empty_file_leaves_the_span_of_the_others(recordings, tmp_path: Path) -> None:
+    empty = empty_recording(tmp_path, "bag", with_topic=True)
+    with Recording([recordings["bag"]]) as rec:
+        span = rec.span_ns
+    assert span[0] > 0
+    for paths in ([empty, recordings["bag"]], [recordings["bag"], empty]):
+        with Recording(paths) as rec:
+            assert rec.span_ns == span
+
+
+# -- a flipped bit in a ROS1 bag ------------------------------------------------------------------------
+CHATTER = 60
+CHUNK_OP = b"op=\x05"
+
+
+def chatter_bag(path: Path, lz4: bool = False) -> Path:
+    """A ROS1 bag of CHATTER std_msgs/String messages in several small chunks."""
+    store = get_typestore(Stores.ROS1_NOETIC)
+    w = Ros1Writer(path)
+    if lz4:
+        w.set_compression(Ros1Writer.CompressionFormat.LZ4)
+    w.chunk_threshold = 300
+    with w:
+        conn = w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+        for i in range(CHATTER):
+            msg = store.types["std_msgs/msg/String"](data=f"hello {i:03d}")
+            w.write(conn, START + i * 1_000_000, store.serialize_ros1(msg, "std_msgs/msg/String"))
+    return path
+
+
+def walk(data: bytes, start: int) -> list[tuple[int, bytes, bytes]]:
+    """(offset, header, data) of consecutive bag records, walked here by hand."""
+    out, pos = [], start
+    while pos < len(data):
+        (hlen,) = struct.unpack_from("<I", data, pos)
+        (dlen,) = struct.unpack_from("<I", data, pos + 4 + hlen)
+        out.append((pos, data[pos + 4 : pos + 4 + hlen], data[pos + 8 + hlen : pos + 8 + hlen + dlen]))
+        pos += 8 + hlen + dlen
+    return out
+
+
+def chunks_of(path: Path) -> list[tuple[int, bytes, bytes]]:
+    """The chunk records (offset, header, data) of a bag."""
+    return [r for r in walk(path.read_bytes(), len(b"#ROSBAG V2.0\n")) if CHUNK_OP in r[1]]
+
+
+def message_times(chunk_data: bytes) -> set[int]:
+    """Log times of the message records inside an (uncompressed) chunk's data."""
+    times = set()
+    for _, header, _ in walk(chunk_data, 0):
+        if b"op=\x02" in header:
+            sec, nsec = struct.unpack_from("<II", header, header.index(b"time=") + 5)
+            times.add(sec * 1_000_000_000 + nsec)
+    return times
+
+
+def flipped(src: Path, dst: Path, at: int, bit: int) -> Path:
+    data = bytearray(src.read_bytes())
+    data[at] ^= 1 << bit
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def texts(path: Path) -> list[tuple[int, str]]:
+    """(log time, text) of the chatter messages, through Recording."""
+    with Recording([path]) as rec:
+        return [(m.log_ns, rec.deserialize(m).data) for m in rec.messages(["/chatter"])]
+
+
+def the_one_damage(path: Path) -> str:
+    with Recording([path]) as rec:
+        (note,) = rec.damage
+    assert str(path) in note and "\n" not in note
+    return note
+
+
+# where in a chunk's record header to flip which bit: the op value (a chunk becomes index data), the
+# op field's name (no op at all), the compression name (into a byte that is not UTF-8)
+FLIPS = {"op value": (CHUNK_OP, 3, 0), "op name": (CHUNK_OP, 0, 1), "compression": (b"compression=", 12, 7)}
+
+
+@pytest.mark.parametrize("flip", FLIPS)
+def test_a_flipped_bit_in_a_chunk_header_is_reported_as_lost_messages(tmp_path: Path, flip: str) -> None:
+    src = chatter_bag(tmp_path / "chatter.bag")
+    chunks = chunks_of(src)
+    assert len(chunks) >= 4
+    pos, header, body = chunks[1]
+    marker, offset, bit = FLIPS[flip]
+    bad = flipped(src, tmp_path / "bad.bag", pos + 4 + header.index(marker) + offset, bit)
+    with Ros1Reader(src) as reader:  # the reference: rosbags on the whole file
+        full = [(log, raw) for _, log, raw in reader.messages()]
+    lost = message_times(body)
+    assert len(full) == CHATTER and 0 < len(lost) < CHATTER
+    assert texts(bad) == [(log, text) for log, text in texts(src) if log not in lost]
+    note = the_one_damage(bad)
+    assert "no damage" not in note
+    assert f"at byte {pos} " in note and " lost" in note  # where, and that something was lost there
+    assert f"{len(lost)} of the {CHATTER} messages the index lists were not read" in note
+
+
+def test_a_damaged_chunk_body_found_while_reading_is_an_input_error(tmp_path: Path) -> None:
+    """rosbags opens the bag by its intact index and trips over the damage later: one line, naming the file."""
+    src = chatter_bag(tmp_path / "chatter.bag")
+    pos, header, _ = chunks_of(src)[1]
+    body = pos + 8 + len(header)  # the chunk's data starts with its first record's header length
+    bad = flipped(src, tmp_path / "bad.bag", body + 3, 6)
+    with pytest.raises(InputError) as info:
+        texts(bad)
+    assert str(info.value).startswith(f"{bad}: cannot read the recording after the message logged at ")
+    assert "\n" not in str(info.value) and info.value.__cause__ is not None
+
+
+def test_a_chunk_that_does_not_decompress_loses_only_its_messages(tmp_path: Path) -> None:
+    import lz4.frame
+
+    src = chatter_bag(tmp_path / "lz4.bag", lz4=True)
+    chunks = chunks_of(src)
+    pos, header, body = chunks[1]
+    # garble the lz4 frame's magic number (the chunk no longer decompresses, its length still holds), and
+    # cut the file before its last chunk, so that the index is gone and the records are read one by one
+    bad = flipped(src, tmp_path / "bad.bag", pos + 8 + len(header), 0)
+    bad.write_bytes(bad.read_bytes()[: chunks[-1][0]])
+    lost = message_times(lz4.frame.decompress(body)) | message_times(lz4.frame.decompress(chunks[-1][2]))
+    assert texts(bad) == [(log, text) for log, text in texts(src) if log not in lost]
+    note = the_one_damage(bad)
+    assert f"the chunk at byte {pos} could not be decompressed ('lz4'" in note and "its messages are lost" in note
+    assert "the data ends" not in note  # it ends at a record boundary: nothing is cut off
 
 
 # -- a real ROS2 MCAP with service channels -------------------------------------------------------------

@@ -155,8 +155,8 @@ def _livox_ros1_head(data: bytes | memoryview) -> tuple[int, str, int, int, int]
         _, sec, nsec, flen = _ROS1_HEADER.unpack_from(data, 0)
         start = 16 + flen
         timebase, _, _, n = _ROS1_LIVOX.unpack_from(data, start)
-    except struct.error:
-        raise WireError(f"CustomMsg of {len(data)} bytes ends inside its header") from None
+    except struct.error as err:
+        raise WireError(f"CustomMsg of {len(data)} bytes ends inside its header") from err
     frame = bytes(data[16:start]).decode("utf-8", "replace")
     return sec * 1_000_000_000 + nsec, frame, timebase, n, start + _ROS1_LIVOX.size
 
@@ -266,8 +266,9 @@ def poses_of(msg: object, msgtype: str, parent: str, child: str) -> list[tuple[i
         return [(_stamp(msg), _pose_matrix(tr.translation, tr.rotation))]
     if msgtype in ("tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"):
         out = []
+        want = (parent.lstrip("/"), child.lstrip("/"))
         for t in msg.transforms:  # type: ignore[attr-defined]
-            if t.header.frame_id.lstrip("/") == parent.lstrip("/") and t.child_frame_id.lstrip("/") == child.lstrip("/"):
+            if (t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")) == want:
                 out.append((_stamp(t), _pose_matrix(t.transform.translation, t.transform.rotation)))
         return out
     raise InputError(f"not a pose message type: {msgtype}")

@@ -18,7 +18,7 @@ MCAP without its summary) is read sequentially up to the damage, and
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -26,7 +26,8 @@ from typing import NamedTuple
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from fusion_data.errors import InputError
+from fusion_data.errors import FusionError, InputError
+from fusion_data.ingest.ros1_stream import Ros1FormatError, StreamState, read_sequential
 from fusion_data.ingest.typestore import TF_MESSAGE_MSG
 
 
@@ -67,7 +68,7 @@ class _Source:
 
     path: Path
     topics: dict[str, TopicInfo]
-    span: tuple[int, int] = (0, 0)  # first and last log time (ns)
+    span: tuple[int, int] | None = None  # first and last log time (ns); None without messages
     damage: str | None = None
 
     def read(self, topics: set[str], start_ns: int | None, stop_ns: int | None) -> Iterator[RawMessage]:
@@ -88,9 +89,10 @@ class _RosbagsSource(_Source):
         self.ros1 = ros1
         self.reader = Reader1(path) if ros1 else Reader2(path)
         self.reader.open()
-        # rosbags' end_time is just after the last message; the span holds the last log time itself
-        start, end = int(self.reader.start_time), int(self.reader.end_time)
-        self.span = (start, max(start, end - 1))
+        if self.reader.message_count:
+            # rosbags' end_time is just after the last message; the span holds the last log time itself
+            start, end = int(self.reader.start_time), int(self.reader.end_time)
+            self.span = (start, max(start, end - 1))
         self.topics = {}
         counts: dict[str, int] = {}
         for c in self.reader.connections:
@@ -116,32 +118,22 @@ class _Ros1StreamSource(_Source):
     """A ROS1 bag without a usable index, read record by record up to its damage."""
 
     def __init__(self, path: Path, why: str) -> None:
-        from fusion_data.ingest.ros1_stream import StreamState, read_sequential
-
         self.path = path
-        self._read = read_sequential
-        self._state_cls = StreamState
         # one pass over the file to learn its connections and where it ends
         state = StreamState()
-        counts: dict[int, int] = {}
-        first, last = None, 0
-        for conn, log_ns, _ in read_sequential(path, state):
-            counts[conn.id] = counts.get(conn.id, 0) + 1
-            first = log_ns if first is None else min(first, log_ns)
-            last = max(last, log_ns)
-        self.span = (first or 0, last)
+        logs = [log_ns for _, log_ns, _ in read_sequential(path, state)]
+        self.span = (min(logs), max(logs)) if logs else None
         self.topics = {}
         for conn in state.connections.values():
             info = self.topics.get(conn.topic)
-            n = counts.get(conn.id, 0) + (info.count if info else 0)
+            n = state.read.get(conn.id, 0) + (info.count if info else 0)
             self.topics[conn.topic] = TopicInfo(conn.topic, _normalise(conn.msgtype), n, "ros1", conn.msgdef, "msg")
-        where = f"at byte {state.offset}: {state.reason}" if state.damaged else "(no damage found in the records)"
-        self.damage = f"{path}: index unusable ({why}); read sequentially, the data ends {where}"
+        found = "; ".join(state.problems()) or "the data ends (no damage found in the records)"
+        self.damage = f"{path}: index unusable ({why}); read sequentially, {found}"
 
     def read(self, topics: set[str], start_ns: int | None, stop_ns: int | None) -> Iterator[RawMessage]:
-        state = self._state_cls()
-        for conn, log_ns, data in self._read(self.path, state):
-            if conn.topic in topics and (start_ns is None or log_ns >= start_ns) and (stop_ns is None or log_ns < stop_ns):
+        for conn, log_ns, data in read_sequential(self.path, StreamState()):
+            if conn.topic in topics and _in_range(log_ns, start_ns, stop_ns):
                 yield RawMessage(conn.topic, _normalise(conn.msgtype), log_ns, data, "ros1")
 
 
@@ -162,14 +154,16 @@ class _McapSource(_Source):
             self.profile = reader.get_header().profile
             schemas, channels = summary.schemas, summary.channels
             stats = summary.statistics
-        except Exception as err:  # noqa: BLE001 - any failure to seek means: read sequentially
+        except Exception as err:  # any failure to seek means: read sequentially
             self.sequential = True
             self.profile, schemas, channels, counts, cut = self._scan()
-            self.damage = f"{self.path}: summary unusable ({err}); read sequentially, {cut or 'the file ends cleanly'}"
+            found = cut or "the file ends cleanly"
+            self.damage = f"{self.path}: summary unusable ({_first_line(err)}); read sequentially, {found}"
         else:
             if stats is not None:
                 counts = dict(stats.channel_message_counts)
-                self.span = (stats.message_start_time, stats.message_end_time)
+                if stats.message_count:
+                    self.span = (stats.message_start_time, stats.message_end_time)
             else:  # the Statistics record is optional: count in one pass
                 _, _, _, counts, _ = self._scan()
         self.schemas, self.channels = schemas, channels
@@ -211,11 +205,11 @@ class _McapSource(_Source):
                 elif isinstance(rec, Header):
                     profile = rec.profile
                 good = self.file.tell()
-        except Exception as err:  # noqa: BLE001 - the damage: stop here
+        except Exception as err:  # the damage: stop here
             size = self.path.stat().st_size
             after = f", after the message logged at {last} ns" if first is not None else ""
             cut = f"the data ends at byte {good} of {size}{after}: a record is cut off ({type(err).__name__})"
-        self.span = (first or 0, last)
+        self.span = None if first is None else (first, last)
         return profile, schemas, channels, counts, cut
 
     def read(self, topics: set[str], start_ns: int | None, stop_ns: int | None) -> Iterator[RawMessage]:
@@ -225,18 +219,8 @@ class _McapSource(_Source):
         ser = {cid: ("ros1" if ch.message_encoding == "ros1" else "cdr") for cid, ch in wanted.items()}
         names = {cid: self.topics[ch.topic].msgtype for cid, ch in wanted.items()}
         if self.sequential:
-            from mcap.records import Message
-            from mcap.stream_reader import StreamReader
-
-            self.file.seek(0)
-            try:
-                for rec in StreamReader(self.file, skip_magic=False).records:
-                    if isinstance(rec, Message) and rec.channel_id in wanted and \
-                            (start_ns is None or rec.log_time >= start_ns) and (stop_ns is None or rec.log_time < stop_ns):
-                        ch = wanted[rec.channel_id]
-                        yield RawMessage(ch.topic, names[rec.channel_id], rec.log_time, rec.data, ser[rec.channel_id])
-            except Exception:  # noqa: BLE001 - the damage reported in self.damage
-                return
+            for cid, log_ns, data in self._records(set(wanted), start_ns, stop_ns):
+                yield RawMessage(wanted[cid].topic, names[cid], log_ns, data, ser[cid])
             return
         from mcap.reader import make_reader
 
@@ -246,8 +230,28 @@ class _McapSource(_Source):
                                                ending_before=stop_ns, log_time_order=True):
             yield RawMessage(ch.topic, names[ch.id], msg.log_time, msg.data, ser[ch.id])
 
+    def _records(self, channels: set[int], start_ns: int | None,
+                 stop_ns: int | None) -> Iterator[tuple[int, int, bytes]]:
+        """(channel id, log time, data) of the messages in file order, up to the damage (``self.damage``)."""
+        from mcap.records import Message
+        from mcap.stream_reader import StreamReader
+
+        self.file.seek(0)
+        try:
+            for rec in StreamReader(self.file, skip_magic=False).records:
+                if isinstance(rec, Message) and rec.channel_id in channels and \
+                        _in_range(rec.log_time, start_ns, stop_ns):
+                    yield rec.channel_id, rec.log_time, rec.data
+        except Exception:  # the damage, reported in self.damage: the usable part ends here
+            return
+
     def close(self) -> None:
         self.file.close()
+
+
+def _in_range(log_ns: int, start_ns: int | None, stop_ns: int | None) -> bool:
+    """Whether a log time lies in [start, stop) (None: open on that side)."""
+    return (start_ns is None or log_ns >= start_ns) and (stop_ns is None or log_ns < stop_ns)
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -261,52 +265,79 @@ def _mcap_profile(path: Path) -> str:
         with open(path, "rb") as f:
             rec = next(iter(StreamReader(f, skip_magic=False).records))
             return getattr(rec, "profile", "")
-    except Exception:  # noqa: BLE001 - not readable as MCAP
+    except Exception:  # not readable as MCAP
         return ""
+
+
+def _first_line(err: BaseException) -> str:
+    """An exception's message on one line (the CLI prints errors on one line)."""
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
+
+
+def _open_bag_folder(path: Path) -> _Source:
+    """A ROS2 bag folder; a damaged one of one MCAP file is read through the mcap library."""
+    if not (path / "metadata.yaml").is_file():
+        raise InputError(f"{path}: a folder, but not a ROS2 bag (no metadata.yaml)")
+    try:
+        return _RosbagsSource(path, ros1=False)
+    except Exception as err:  # fall back to the storage files themselves
+        files = sorted(path.glob("*.mcap"))
+        if len(files) == 1:
+            src = _McapSource(files[0])
+            src.damage = src.damage or f"{path}: {_first_line(err)}"
+            return src
+        raise InputError(f"{path}: cannot read ROS2 bag: {_first_line(err)}") from err
+
+
+def _open_ros1_bag(path: Path) -> _Source:
+    """A ROS1 bag through rosbags, or record by record when its index is unusable."""
+    try:
+        return _RosbagsSource(path, ros1=True)
+    except Exception as err:  # rosbags needs the index: read the records instead
+        try:
+            return _Ros1StreamSource(path, _first_line(err))
+        except Ros1FormatError as bad:
+            raise InputError(str(bad)) from bad
+
+
+def _open_mcap(path: Path) -> _Source:
+    """A bare MCAP file: the ros2 profile through rosbags, anything else (or a damaged one) through mcap."""
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise InputError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    if _mcap_profile(path) == "ros2":
+        try:
+            return _RosbagsSource(path, ros1=False)
+        except Exception:  # damaged or unusual: the mcap library reads it
+            pass
+    return _McapSource(path)
+
+
+def _open_sqlite(path: Path) -> _Source:
+    """A bare rosbag2 sqlite3 file."""
+    try:
+        return _RosbagsSource(path, ros1=False)
+    except Exception as err:  # whatever rosbags refuses, named with the file
+        raise InputError(f"{path}: cannot read sqlite3 bag: {_first_line(err)}") from err
+
+
+#: How each single-file format is opened, by file suffix (matched in lower case).
+_OPENERS: dict[str, Callable[[Path], _Source]] = {".bag": _open_ros1_bag, ".mcap": _open_mcap, ".db3": _open_sqlite}
+#: The suffixes of the single-file formats (a ROS2 bag folder has none).
+RECORDING_SUFFIXES = tuple(_OPENERS)
 
 
 def _open_source(path: Path) -> _Source:
     if not path.exists():
         raise InputError(f"{path}: no such recording")
     if path.is_dir():
-        if not (path / "metadata.yaml").is_file():
-            raise InputError(f"{path}: a folder, but not a ROS2 bag (no metadata.yaml)")
-        try:
-            return _RosbagsSource(path, ros1=False)
-        except Exception as err:  # noqa: BLE001 - fall back to the storage files themselves
-            files = sorted(path.glob("*.mcap"))
-            if len(files) == 1:
-                src = _McapSource(files[0])
-                src.damage = src.damage or f"{path}: {err}"
-                return src
-            raise InputError(f"{path}: cannot read ROS2 bag: {err}") from None
-    suffix = path.suffix.lower()
-    if suffix == ".bag":
-        try:
-            return _RosbagsSource(path, ros1=True)
-        except Exception as err:  # noqa: BLE001 - rosbags needs the index: read the records instead
-            from fusion_data.ingest.ros1_stream import Ros1FormatError
-
-            try:
-                return _Ros1StreamSource(path, str(err))
-            except Ros1FormatError as bad:
-                raise InputError(str(bad)) from None
-    if suffix == ".mcap":
-        with open(path, "rb") as f:
-            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-                raise InputError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
-        if _mcap_profile(path) == "ros2":
-            try:
-                return _RosbagsSource(path, ros1=False)
-            except Exception:  # noqa: BLE001 - damaged or unusual: the mcap library reads it
-                pass
-        return _McapSource(path)
-    if suffix == ".db3":
-        try:
-            return _RosbagsSource(path, ros1=False)
-        except Exception as err:  # noqa: BLE001
-            raise InputError(f"{path}: cannot read sqlite3 bag: {err}") from None
-    raise InputError(f"{path}: unknown recording format (expected .bag, .mcap, .db3 or a ROS2 bag folder)")
+        return _open_bag_folder(path)
+    opener = _OPENERS.get(path.suffix.lower())
+    if opener is None:
+        raise InputError(f"{path}: unknown recording format (expected {', '.join(RECORDING_SUFFIXES)} "
+                         "or a ROS2 bag folder)")
+    return opener(path)
 
 
 class Recording:
@@ -314,7 +345,7 @@ class Recording:
 
     Args:
         paths: the files (or ROS2 bag folders) of one recording.
-        name: what to call it (default: the first file's stem).
+        name: what to call it (default: :func:`recording_name` of the first file).
 
     Raises:
         InputError: a path is missing or not a recording.
@@ -324,7 +355,7 @@ class Recording:
         if not paths:
             raise InputError("no recording files given")
         self.paths = [Path(p) for p in paths]
-        self.name = name or _recording_name(self.paths[0])
+        self.name = name or recording_name(self.paths[0])
         #: how errors name the recording: its (first) file
         self.where = str(self.paths[0]) + (f" (and {len(self.paths) - 1} more files)" if len(self.paths) > 1 else "")
         self.sources: list[_Source] = []
@@ -344,8 +375,11 @@ class Recording:
 
     @property
     def span_ns(self) -> tuple[int, int]:
-        """First and last log time over all files."""
-        return min(s.span[0] for s in self.sources), max(s.span[1] for s in self.sources)
+        """First and last log time over all files; (0, 0) for a recording without messages."""
+        spans = [s.span for s in self.sources if s.span is not None]
+        if not spans:
+            return (0, 0)
+        return min(a for a, _ in spans), max(b for _, b in spans)
 
     @property
     def damage(self) -> list[str]:
@@ -386,7 +420,7 @@ class Recording:
                  stop_ns: int | None = None) -> Iterator[RawMessage]:
         """Raw messages of ``topics`` in log-time order across all files (log time in [start, stop))."""
         wanted = set(topics)
-        streams = [src.read(wanted, start_ns, stop_ns) for src in self.sources]
+        streams = [_guarded(src.path, src.read(wanted, start_ns, stop_ns)) for src in self.sources]
         if len(streams) == 1:
             yield from streams[0]
         else:
@@ -414,9 +448,9 @@ class Recording:
                     store.register(get_types_from_msg(info.msgdef, info.msgtype))
             else:
                 store = _fallback_store(info.serialization)
-        except Exception as err:  # noqa: BLE001 - name the channel that failed
+        except Exception as err:  # name the channel that failed
             raise InputError(f"{self.where}: cannot parse the message definition of {topic} [{info.msgtype}]: "
-                             f"{str(err).splitlines()[0]}") from None
+                             f"{_first_line(err)}") from err
         self._stores[topic] = store
         return store
 
@@ -428,6 +462,21 @@ class Recording:
         return store.deserialize_cdr(msg.data, msg.msgtype)
 
 
+def _guarded(path: Path, stream: Iterator[RawMessage]) -> Iterator[RawMessage]:
+    """``stream``, with a reader failing in the middle of the file (a damaged chunk that the index
+    hid at opening) turned into an :class:`InputError` that names the file and the last message read."""
+    last = None
+    try:
+        for msg in stream:
+            last = msg.log_ns
+            yield msg
+    except FusionError:
+        raise
+    except Exception as err:  # whatever the reader library raises, on one line
+        after = "before its first message" if last is None else f"after the message logged at {last} ns"
+        raise InputError(f"{path}: cannot read the recording {after}: {_first_line(err)}") from err
+
+
 def _fallback_store(serialization: str) -> Typestore:
     """A store of the standard types for files without definitions (older rosbag2 sqlite3 bags)."""
     store = get_typestore(Stores.ROS1_NOETIC if serialization == "ros1" else Stores.ROS2_HUMBLE)
@@ -436,9 +485,14 @@ def _fallback_store(serialization: str) -> Typestore:
     return store
 
 
-def _recording_name(path: Path) -> str:
-    name = path.name
-    for suffix in (".bag", ".mcap", ".db3"):
-        if name.endswith(suffix):
-            return name[: -len(suffix)]
-    return name
+def recording_name(path: str | Path) -> str:
+    """What a recording is called, the prefix of its sample ids: its file name without the format suffix.
+
+    ``flight.bag``, ``flight.mcap``, ``flight.db3`` and a ROS2 bag folder
+    ``flight/`` are all ``flight``; the suffix is matched case-insensitively,
+    as the format is (``FLIGHT.BAG`` is ``FLIGHT``).
+    """
+    path = Path(path)
+    if path.suffix.lower() in RECORDING_SUFFIXES:
+        return path.name[: -len(path.suffix)]
+    return path.name
