@@ -231,7 +231,7 @@ def test_output_folder_rules(recording, tmp_path):
         _build([a], foreign, overwrite=True)
     assert (foreign / "holiday.jpg").exists()
     (tmp_path / "a-file").write_text("x")
-    with pytest.raises(StateError, match="is a file"):
+    with pytest.raises(StateError, match="is an existing file"):
         _build([a], tmp_path / "a-file")
 
 

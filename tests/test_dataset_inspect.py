@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from fusion_data.dataset.autolabel import project_target, target_points
-from fusion_data.dataset.build import brightness_stats, build_dataset, suggest_subset
+from fusion_data.dataset.brightness import brightness_stats, suggest_subset
+from fusion_data.dataset.build import build_dataset
 from fusion_data.dataset.config import BuildConfig, TargetModel
 from fusion_data.dataset.inspect import inspect_dataset, preview
 from fusion_data.dataset.manifest import Entry

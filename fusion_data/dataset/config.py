@@ -1,11 +1,17 @@
-"""Configuration of a dataset build (``fusion build-dataset --config BUILD.yaml`` and its options)."""
+"""Configuration of a dataset build (``fusion build-dataset --config BUILD.yaml`` and its options).
+
+Every value is checked here, whether it comes from a YAML file or the command
+line, so that a bad one stops the build before the output folder is touched
+(a :class:`~fusion_data.errors.ConfigError` naming the key, through
+:func:`fusion_data.config.validate`).
+"""
 
 from __future__ import annotations
 
 import math
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from fusion_data.config import StrictModel
 
@@ -29,6 +35,16 @@ class TargetModel(StrictModel):
     top_z: float = 0.066
     size: list[float] = Field(default_factory=lambda: [0.46, 0.46, 0.19])
     center: list[float] = Field(default_factory=lambda: [0.0, 0.0, -0.03])
+
+    @field_validator("body_half", "size", "center")
+    @classmethod
+    def _lengths(cls, v: list[float], info: ValidationInfo) -> list[float]:
+        n = {"body_half": 2, "size": 3, "center": 3}[str(info.field_name)]
+        if len(v) != n or not all(math.isfinite(x) for x in v):
+            raise ValueError(f"expected {n} finite numbers")
+        if info.field_name != "center" and min(v) <= 0:
+            raise ValueError("expected positive sizes")
+        return v
 
 
 class LabelConfig(StrictModel):
@@ -77,16 +93,40 @@ class BuildConfig(StrictModel):
 
     k: int = Field(40, ge=1, description="LiDAR scans accumulated per frame")
     method: Literal["original", "reordered", "discretized"] = "discretized"
-    gamma: float = Field(0.1, gt=0)
-    kernel: int = Field(5, ge=1)
-    kd_cap: float = Field(0.05, gt=0)
+    gamma: float = Field(0.1, gt=0, description="discretisation step in pixels: 1/n for a whole n")
+    kernel: int = Field(5, ge=1, description="up-sampling window in pixels: odd")
+    kd_cap: float = Field(0.05, gt=0, allow_inf_nan=False)
     kr_mode: Literal["paper", "range"] = "paper"
     sign: Literal["signed", "abs"] = "signed"
     deskew: bool = False
     pose_mode: Literal["closest", "interpolate"] = "closest"
-    pose_tolerance_ms: float = Field(100.0, gt=0, description="largest gap between a time and its nearest pose")
-    sync_window_ms: float = Field(500.0, gt=0, description="how long a frame waits for late scans and poses")
+    pose_tolerance_ms: float = Field(100.0, gt=0, allow_inf_nan=False,
+                                     description="largest gap between a time and its nearest pose")
+    sync_window_ms: float = Field(500.0, gt=0, allow_inf_nan=False,
+                                  description="how long a frame waits for late scans and poses")
     frame_stride: int = Field(1, ge=1, description="keep every n-th camera frame")
     classes: list[str] = Field(default_factory=lambda: ["target"])
     labels: LabelConfig = Field(default_factory=LabelConfig)
     splits: SplitConfig = Field(default_factory=SplitConfig)
+
+    @field_validator("kernel")
+    @classmethod
+    def _odd(cls, v: int) -> int:
+        if v % 2 == 0:
+            raise ValueError("the up-sampling window must be an odd number of pixels (3, 5, 7, ...)")
+        return v
+
+    @field_validator("gamma")
+    @classmethod
+    def _whole_steps(cls, v: float) -> float:
+        steps = 1.0 / v
+        if abs(steps - round(steps)) > 1e-9:
+            raise ValueError("gamma must be 1/n pixels for a whole n (1, 0.5, 0.2, 0.1, ...)")
+        return v
+
+    @field_validator("classes")
+    @classmethod
+    def _class_names(cls, v: list[str]) -> list[str]:
+        if not v or not all(name.strip() for name in v) or len(set(v)) != len(v):
+            raise ValueError("expected one or more distinct, non-empty class names")
+        return v

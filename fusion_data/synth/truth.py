@@ -1,27 +1,34 @@
 """Ground truth of a synthetic recording: exact 2D boxes of the UAVs in every camera frame.
 
-Written as a JSON sidecar next to the recording (``NAME.truth.json``), so a
-dataset can be labelled without any detector and every test can check the
+Computed while the world renders and written as the recording's sidecar
+(``NAME.truth.json``, format and reading in :mod:`fusion_data.dataset.sidecar`),
+so a dataset can be labelled without any detector and every test can check the
 geometry against an independent projection.
 
 Boxes are ``[x_min, y_min, x_max, y_max]`` in pixel coordinates where integer
-values are pixel centres (OpenCV's convention, DESIGN.md section 3): the image
-spans -0.5 .. W-0.5, and a box around pixels 10..20 is [9.5, ..., 20.5, ...].
-``box_full`` bounds the UAV's whole projection (the amodal box), computed
-from its exact surface; ``box`` is what a careful labeller draws: the box of
-the visible UAV, i.e. ``box_full`` clipped to the image when nothing hides
-it, else the extent of its visible part measured on a supersampled render.
+values are pixel centres (OpenCV's convention): the image spans -0.5 .. W-0.5,
+and a box around pixels 10..20 is [9.5, ..., 20.5, ...]. ``box_full`` bounds
+the UAV's whole projection (the amodal box), computed from its exact surface;
+``box`` is what a careful labeller draws: the box of the visible UAV, i.e.
+``box_full`` clipped to the image when nothing hides it, else the extent of its
+visible part measured on a supersampled render.
 """
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fusion_data.dataset.sidecar import (
+    BOX_CONVENTION,
+    TRUTH_FORMAT,
+    TRUTH_VERSION,
+    load_truth,
+    truth_path,
+    write_truth,
+)
 from fusion_data.synth.camera import (
     SUPERSAMPLE,
     CameraSim,
@@ -33,21 +40,12 @@ from fusion_data.synth.camera import (
 )
 from fusion_data.synth.shapes import INTERSECT
 
-TRUTH_FORMAT = "fusion-synth-truth"
-TRUTH_VERSION = 1
+#: the sidecar's names, importable from here too (the recorder and older scripts take them from this module)
+__all__ = ["BOX_CONVENTION", "CLASSES", "TRUTH_FORMAT", "TRUTH_VERSION", "TruthRecorder", "load_truth",
+           "truth_path"]
+
+#: the synthetic world's classes; an object's ``class_id`` indexes this tuple
 CLASSES = ("target", "distractor")
-BOX_CONVENTION = (
-    "[x_min, y_min, x_max, y_max] in pixels; integer coordinates are pixel centres "
-    "(top-left pixel centre at 0,0), so the image spans -0.5..W-0.5"
-)
-
-
-def truth_path(recording: Path) -> Path:
-    """The sidecar path of a recording: ``flight.bag`` / ``flight/`` / ``flight.mcap`` -> ``flight.truth.json``."""
-    name = recording.name
-    for suffix in (".bag", ".mcap"):
-        name = name.removesuffix(suffix)
-    return recording.with_name(name + ".truth.json")
 
 
 def _round(values: np.ndarray, digits: int = 3) -> list[float]:
@@ -164,14 +162,5 @@ class TruthRecorder:
         return hit.reshape(rows, cols)
 
     def write(self, path: Path) -> None:
-        """Write the sidecar JSON (temporary name, then rename)."""
-        doc = dict(self.header)
-        doc["frames"] = self.frames
-        tmp = path.with_name(path.name + ".partial")
-        tmp.write_text(json.dumps(doc, indent=1), encoding="utf-8")
-        os.replace(tmp, path)
-
-
-def load_truth(path: str | Path) -> dict[str, Any]:
-    """Read a ground-truth sidecar."""
-    return json.loads(Path(path).read_text(encoding="utf-8"))
+        """Write the sidecar JSON atomically (temporary name, then rename)."""
+        write_truth(path, self.header, self.frames)

@@ -1,0 +1,92 @@
+"""The units of work of a build: a recording, or a time chunk of one, and what building it did.
+
+One job per recording; when there are more workers than recordings, each
+recording is cut into time chunks so that every worker has one. A job's key
+names its part list, so the same recordings and worker count always give the
+same keys (which ``--resume`` relies on).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fusion_data.dataset.format import safe_name
+from fusion_data.dataset.manifest import Entry
+from fusion_data.dataset.skips import Skip
+from fusion_data.ingest.recording import Recording
+
+
+@dataclass
+class Job:
+    """A recording, or a time chunk of one, to build."""
+
+    index: int
+    name: str
+    paths: list[str]
+    subset: str
+    split: str | None  # None: split by frame
+    start_ns: int | None = None  # camera stamps in [start, stop)
+    stop_ns: int | None = None
+    chunk: int = 0
+
+    @property
+    def key(self) -> str:
+        return f"{self.index:04d}-{safe_name(self.name)}-{self.chunk:03d}"
+
+    def holds(self, t: int) -> bool:
+        """Whether a frame at ``t`` belongs to this job (always, unless it is a chunk)."""
+        return self.start_ns is None or self.start_ns <= t < self.stop_ns  # type: ignore[operator]
+
+
+@dataclass
+class JobResult:
+    """What one job did: frames seen, samples written, skips by reason (with a first example of each)."""
+
+    key: str
+    name: str
+    chunk: int
+    frames: int = 0
+    samples: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    examples: dict[str, str] = field(default_factory=dict)  # a first message per skip reason
+    dropped_points: dict[str, int] = field(default_factory=dict)
+    damage: list[str] = field(default_factory=list)
+    label_problems: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def skip(self, skip: Skip) -> None:
+        """Count a skipped frame (or scan) and keep the first example of its reason."""
+        self.skipped[skip.reason] = self.skipped.get(skip.reason, 0) + 1
+        self.examples.setdefault(skip.reason, skip.example)
+
+    def drop(self, dropped: dict[str, int]) -> None:
+        """Add the points accumulation dropped (by reason) for one sample."""
+        for reason, n in dropped.items():
+            self.dropped_points[reason] = self.dropped_points.get(reason, 0) + n
+
+    def line(self) -> str:
+        """One line for the terminal."""
+        skipped = ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())) or "none"
+        chunk = f" (chunk {self.chunk})" if self.chunk else ""
+        return (f"  {self.name}{chunk}: {self.samples} samples from {self.frames} frames in {self.seconds:.1f} s; "
+                f"skipped: {skipped}")
+
+
+def plan_jobs(entries: list[Entry], workers: int) -> list[Job]:
+    """One job per recording; a long recording is cut into time chunks when there are more workers than
+    recordings."""
+    jobs = []
+    chunks = max(1, workers // max(len(entries), 1)) if workers > len(entries) else 1
+    for i, e in enumerate(entries):
+        paths = [str(p) for p in e.paths]
+        if chunks == 1:
+            jobs.append(Job(i, e.name, paths, e.subset or "", e.split))
+            continue
+        with Recording(paths) as rec:
+            t0, t1 = rec.span_ns
+        edges = np.linspace(t0, t1 + 1, chunks + 1).astype(np.int64)
+        for c in range(chunks):
+            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, int(edges[c]), int(edges[c + 1]), c))
+    return jobs
