@@ -309,4 +309,3 @@ def test_header_stamp_split(enc: MessageEncoder, stamp: int) -> None:
     raw = enc.livox_custom(stamp, "x", 1, 0, np.zeros(0, CUSTOM_POINT_ROS1))
     back = deserialize(enc, raw, enc.livox_type)
     assert (back.header.stamp.sec, back.header.stamp.nanosec) == expected
-    assert STAMP // 10**9 == 1_717_243_200 and STAMP % 10**9 == 123_456_789

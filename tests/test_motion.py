@@ -15,9 +15,9 @@ import pytest
 
 from fusion_data.synth.lidar import PRISM_OMEGA, rosette_directions
 from fusion_data.synth.motion import GRAVITY, detector_flight, hovering_uav, look_away
+from fusion_data.synth.world import FLIGHTS
 
 HOME = np.array([0.0, 0.0, 2.0])
-FLIGHTS = ("hover", "line", "square", "circle")
 MOTIONS = [(k, s) for k in (*FLIGHTS, "uav") for s in (0, 1, 2)]
 G = np.array([0.0, 0.0, GRAVITY])
 

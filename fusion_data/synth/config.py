@@ -15,6 +15,9 @@ from fusion_data.config import StrictModel
 from fusion_data.subsets import Subset
 
 Flight = Literal["hover", "line", "square", "circle"]
+"""How the detector flies (see :mod:`fusion_data.synth.motion`)."""
+Layout = Literal["field", "street", "forest", "hangar"]
+"""The scene around the target (see :mod:`fusion_data.synth.world`)."""
 Format = Literal["bag", "mcap", "db3", "mcap-ros1"]
 
 #: File name suffix of each format (ROS2 bags are directories).
@@ -24,7 +27,7 @@ FORMAT_SUFFIX = {"bag": ".bag", "mcap": "", "db3": "", "mcap-ros1": ".mcap"}
 class WorldOptions(StrictModel):
     """What the world looks like and how the detector flies."""
 
-    layout: Literal["auto", "field", "street", "forest", "hangar"] = Field(
+    layout: Literal["auto", Layout] = Field(
         "auto", description="scene layout; auto picks one from the seed"
     )
     look_away_fraction: float = Field(

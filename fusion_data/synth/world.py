@@ -16,17 +16,19 @@ darkness; GL-D is daylight with the distractor instead of the target.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import get_args
 
 import numpy as np
 
 from fusion_data.subsets import SUBSETS
+from fusion_data.synth.config import Flight, Layout
 from fusion_data.synth.motion import Motion, detector_flight, hovering_uav
 from fusion_data.synth.shapes import Material, Shape
 from fusion_data.synth.textures import GroundTexture, fractal_image
 from fusion_data.synth.uav import model
 
-LAYOUTS = ("field", "street", "forest", "hangar")
-FLIGHTS = ("hover", "line", "square", "circle")
+LAYOUTS: tuple[Layout, ...] = get_args(Layout)
+FLIGHTS: tuple[Flight, ...] = get_args(Flight)
 
 
 @dataclass(frozen=True)
