@@ -81,10 +81,10 @@ def run(out: Path, preset: DemoPreset, device: str) -> str:
     jobs = [TrainJob(f"{name} {modality}", datasets[name], modality, out / "runs" / name / modality)
             for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
     train_jobs(jobs, *train_settings(preset), device, False, say)
-    results: list[dict] = []
+    results = []
     for name in BUILDS:
         runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
-        results += evaluate(out / "eval" / name, datasets[name], runs, device).results
+        results += evaluate(out / "eval" / name, datasets[name], runs, device).results.values()
     return to_markdown(*table(results))
 
 

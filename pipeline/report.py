@@ -6,9 +6,10 @@ curves and, per subset, one of its best and one of its worst test images.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fusion_pipeline.plan import FLIGHT_PATTERNS
 from fusion_pipeline.preset import DemoPreset
@@ -16,6 +17,9 @@ from fusion_pipeline.preset import DemoPreset
 from fusion_data.dataset.format import SPLITS
 from fusion_data.files import atomic_write, fs_error
 from fusion_data.subsets import SUBSETS, Subset
+
+if TYPE_CHECKING:
+    from fusion_eval.results import EvalResults
 
 #: The paper's Table III, mAP-50 (%) per row of ``fusion_eval.rows.ROWS`` (one fused column: smooth / gamma 0.1).
 PAPER_TABLE3 = {"vision-only": (84.64, 94.29, 39.61, 80.66, 76.09), "LiDAR-only": (98.68, 98.74, 99.00, 98.76, 89.60),
@@ -43,16 +47,16 @@ def paper_table_markdown() -> str:
     return "\n".join(lines)
 
 
-def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Sequence[dict],
+def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[str, EvalResults],
                  stage_seconds: Mapping[str, float]) -> Report:
-    """Write table.md, .csv and .tex, preview.png and README.md into ``out``; ``stage_seconds`` are the times of
-    the stages before this one."""
+    """Write table.md, .csv and .tex, preview.png and README.md into ``out``: ``results`` by modality, in the
+    order of the figures; ``stage_seconds`` are the times of the stages before this one."""
     from fusion_eval.table import table, to_csv, to_latex, to_markdown
 
     from fusion_data.dataset.inspect import preview
     from fusion_data.dataset.reader import Dataset
 
-    parts = table(list(results))
+    parts = table(list(results.values()))
     md = to_markdown(*parts)
     ds = Dataset(dataset)
     counts = {sub: {sp: len(ds.select(split=sp, subsets=[sub])) for sp in SPLITS} for sub in SUBSETS}
@@ -66,8 +70,8 @@ def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Sequence
              "## Settings", "", *_settings(preset, counts), "", "## Time per stage", ""]
     lines += [f"- {name}: {sec:.0f} s" for name, sec in stage_seconds.items()]
     lines += ["", "## Figures", "", "![dataset preview](preview.png)", ""]
-    for r in results:
-        lines += _figures(out, r["model"]["modality"])
+    for modality in results:
+        lines += _figures(out, modality)
     _write(out / "README.md", "\n".join(lines))
     return Report(out / "README.md", md)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from fusion_pipeline.plan import PlannedRecording, recording_plan
 from fusion_pipeline.preset import DemoPreset, train_settings
@@ -18,6 +19,9 @@ from fusion_train.config import Modality
 from fusion_train.pool import JobResult, Say, TrainJob, train_jobs
 
 from fusion_data.dataset.format import SPLITS
+
+if TYPE_CHECKING:
+    from fusion_eval.results import EvalResults
 
 #: The models of a demo: fused, vision-only and LiDAR-only (``fusion_train.config.Modality``).
 MODALITIES: tuple[Modality, ...] = ("rgb", "xyz", "fused")
@@ -73,10 +77,10 @@ class Trained:
 
 @dataclass(frozen=True)
 class Evaluated:
-    """The results (``fusion_eval.results``) of every model on the test split."""
+    """The results of every model on the test split, by modality."""
 
     folder: Path
-    results: tuple[dict, ...]
+    results: dict[Modality, EvalResults]
 
     def describe(self) -> str:
         return f"{len(self.results)} models on the test split: {self.folder}"
@@ -134,12 +138,12 @@ def evaluate(folder: Path, dataset: Path, runs: Mapping[Modality, Path], device:
     from fusion_eval.evaluate import evaluate as evaluate_model
     from fusion_eval.results import read_results
 
-    results = []
+    results = {}
     for modality, run in runs.items():
         target = folder / modality
         if (target / "results.json").is_file():
-            results.append(read_results(target))
+            results[modality] = read_results(target)
         else:
-            results.append(evaluate_model(run / "best.pt", dataset, EvalSettings(split="test"), target,
-                                          device=device, progress=progress))
-    return Evaluated(folder, tuple(results))
+            results[modality] = evaluate_model(run / "best.pt", dataset, EvalSettings(split="test"), target,
+                                               device=device, progress=progress)
+    return Evaluated(folder, results)
