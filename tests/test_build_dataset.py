@@ -56,7 +56,7 @@ def test_every_format_builds_the_same_dataset(recording, tmp_path, options):
     a, b = Dataset(ref.out), Dataset(other.out)
     assert [r.id for r in a.rows] == [r.id for r in b.rows] and len(a.rows) >= 8
     assert [r.n_boxes for r in a.rows] == [r.n_boxes for r in b.rows]
-    for ra, rb in zip(a.rows, b.rows):
+    for ra, rb in zip(a.rows, b.rows, strict=True):
         sa, sb = a.load(ra), b.load(rb)
         assert np.array_equal(sa.valid, sb.valid)
         assert np.abs(sa.xyz - sb.xyz).max() <= 0.01 + 1e-6
@@ -89,7 +89,7 @@ def test_dataset_files_follow_the_format(recording, tmp_path):
         objs = [o for o in by_stamp[int(r["stamp_ns"])]["objects"] if o["class"] == "target" and o["box"]]
         lines = (s.out / r["label"]).read_text().splitlines()
         assert len(lines) == len(objs)
-        for line, o in zip(lines, objs):
+        for line, o in zip(lines, objs, strict=True):
             c, cx, cy, w, h = map(float, line.split())
             x0, y0, x1, y1 = o["box"]
             assert c == 0
@@ -114,7 +114,7 @@ def test_automatic_labels_match_the_ground_truth(recording, tmp_path):
         source="topic", topic="/vrpn_client_node/target/pose")))
     a, b = Dataset(truth.out), Dataset(auto.out)
     ious = []
-    for ra, rb in zip(a.rows, b.rows):
+    for ra, rb in zip(a.rows, b.rows, strict=True):
         assert ra.id == rb.id
         ba, bb = a.boxes(ra), b.boxes(rb)
         if ba and ba[0].width >= 10:
@@ -162,7 +162,10 @@ def test_labels_from_a_folder_and_their_problems(recording, tmp_path):
 
 def test_workers_give_the_same_dataset(recording, tmp_path):
     recs = [recording(format="bag", seed=s).path for s in (21, 22)]
-    entries = lambda: [Entry([p], "GL", "train", name=f"r{i}") for i, p in enumerate(recs)]
+
+    def entries():
+        return [Entry([p], "GL", "train", name=f"r{i}") for i, p in enumerate(recs)]
+
     one = build_dataset(entries(), RIG, FAST, tmp_path / "one", workers=1)
     two = build_dataset(entries(), RIG, FAST, tmp_path / "two", workers=2)
     assert one.samples == two.samples > 0
