@@ -1,24 +1,33 @@
 """The ``fusion`` command line: argument parsing and printing only.
 
-Each command turns its options into the library's config objects and calls
-one library function that a user could call from Python with the same
-arguments. Heavy modules (numpy, OpenCV, torch) are imported inside the
-commands so that ``fusion --help`` stays fast.
+Each command turns its options into the library's arguments, calls one
+library function that a user could call from Python with the same
+arguments, and prints what it returns. Heavy modules (numpy, OpenCV, torch)
+are imported inside the commands so that ``fusion --help`` stays fast.
 
-Errors of the library (:class:`fusion_data.errors.FusionError`) are printed on
-one line and exit with status 2; ``--debug`` shows the traceback instead.
+Every failure is one line on stderr: the library's errors
+(:class:`fusion_data.errors.FusionError`), usage errors and any file-system
+error that escapes a command print ``fusion: error: ...`` and exit with
+status 2; a stopped job prints ``fusion: interrupted ...`` and exits with
+130. ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import typer
+from fusion_eval.bench_all import BENCH_ALL
 
 from fusion_data import __version__
+from fusion_data.subsets import Subset
+
+if TYPE_CHECKING:
+    from fusion_data.bench import BenchReport
 
 
 @dataclass
@@ -54,7 +63,8 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _main(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or summaries; errors only."),
     debug: bool = typer.Option(False, "--debug", help="Show the full traceback of an error."),
 ) -> None:
@@ -66,7 +76,8 @@ def _main(
         warnings.showwarning = _show_warning
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int, file: Any = None,
+                  line: str | None = None) -> None:
     """Library warnings as one line, like errors (``--debug`` keeps Python's form with the source line)."""
     typer.echo(f"fusion: warning: {message}", err=True)
 
@@ -76,7 +87,7 @@ def _say(text: str) -> None:
         typer.echo(text)
 
 
-def _human_bytes(n: int) -> str:
+def _human_bytes(n: float) -> str:
     for unit in ("B", "kB", "MB", "GB"):
         if n < 1000 or unit == "GB":
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
@@ -84,12 +95,40 @@ def _human_bytes(n: int) -> str:
     return f"{n:.1f} GB"
 
 
+def _imgsz(text: str) -> tuple[int, int]:
+    """``512`` or ``672x384`` -> (width, height)."""
+    from fusion_data.errors import ConfigError
+
+    try:
+        parts = [int(v) for v in text.lower().split("x")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (1, 2):
+        raise ConfigError(f"--imgsz {text!r}: expected N or WxH, e.g. 512 or 672x384")
+    return (parts[0], parts[-1])
+
+
+def _int_list(text: str, option: str, example: str) -> list[int]:
+    """``1,2`` -> [1, 2]."""
+    from fusion_data.errors import InputError
+
+    try:
+        return [int(w) for w in text.split(",")]
+    except ValueError as err:
+        raise InputError(f"{option} {text!r}: give worker counts such as {example}") from err
+
+
+def _names(text: str) -> tuple[str, ...]:
+    """``a, b,`` -> ("a", "b")."""
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
 @app.command()
 def synth(
     out: Path | None = typer.Argument(
         None, help="Recording to write: NAME.bag, NAME.mcap (mcap-ros1) or a ROS2 bag folder. "
         "Default: data/<scenario>-<flight>-s<seed>[.bag]."),
-    scenario: Literal["GL", "LL", "CD", "GL-D"] | None = typer.Option(None, "--scenario",
+    scenario: Subset | None = typer.Option(None, "--scenario",
                                            help="Light: good light, low light, complete darkness, or GL with the "
                                            "distractor instead of the target.", show_default="GL"),
     flight: Literal["hover", "line", "square", "circle"] | None = typer.Option(None, "--flight",
@@ -98,8 +137,8 @@ def synth(
     fmt: Literal["bag", "mcap", "db3", "mcap-ros1"] | None = typer.Option(None, "--format",
                                       help="bag: ROS1; mcap / db3: ROS2 bag folder (mcap or sqlite3 storage); "
                                       "mcap-ros1: bare MCAP file with the ros1 profile.", show_default="bag"),
-    lidar_msg: Literal["custom", "pointcloud2"] | None = typer.Option(None, "--lidar-msg",
-                                            help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
+    lidar_msg: Literal["custom", "pointcloud2"] | None = typer.Option(
+        None, "--lidar-msg", help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
     image: Literal["raw", "jpeg"] | None = typer.Option(None, "--image",
                                         help="Image bgra8 or CompressedImage jpeg.", show_default="raw"),
     seed: int | None = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
@@ -111,23 +150,19 @@ def synth(
     show_config: bool = typer.Option(False, "--show-config", help="Print the resolved config as YAML and exit."),
 ) -> None:
     """Write one synthetic flight recording (and its ground-truth sidecar) with the rig's real topics."""
-    from fusion_data.config import dump_yaml, load_model, validate
+    from fusion_data.config import dump_yaml
+    from fusion_data.overlay import overlay_config
     from fusion_data.synth.config import SynthConfig
     from fusion_data.synth.recorder import default_output, synthesize
 
-    base = load_model(SynthConfig, config) if config else SynthConfig()
-    data = base.model_dump()
-    given = {"scenario": scenario, "flight": flight, "duration_s": duration, "format": fmt, "lidar_msg": lidar_msg,
-             "image": image, "seed": seed, "rig": rig}
-    data.update({k: v for k, v in given.items() if v is not None})
-    if layout is not None:
-        data["world"]["layout"] = layout
-    cfg = validate(SynthConfig, data, "command-line options")
+    cfg = overlay_config(SynthConfig, config, {
+        "scenario": scenario, "flight": flight, "duration_s": duration, "format": fmt, "lidar_msg": lidar_msg,
+        "image": image, "seed": seed, "rig": rig, "world.layout": layout})
     if show_config:
         typer.echo(dump_yaml(cfg), nl=False)
         return
-    target = out if out is not None else default_output(cfg)
-    summary = synthesize(cfg, target, overwrite=overwrite, progress=_settings.progress)
+    summary = synthesize(cfg, out if out is not None else default_output(cfg), overwrite=overwrite,
+                         progress=_settings.progress)
     rate = summary.duration_s / max(summary.wall_s, 1e-9)
     _say(f"wrote {summary.path} ({summary.format}, {summary.duration_s:g} s, {summary.layout} layout, "
          f"{_human_bytes(summary.bytes)}) in {summary.wall_s:.1f} s ({rate:.1f}x real time)")
@@ -144,8 +179,7 @@ def build_dataset(
     rig: str = typer.Option("bit-mid40-zed2", "--rig", help="Rig preset name or YAML."),
     config: Path | None = typer.Option(None, "--config", help="Build YAML; options given here override it."),
     manifest: Path | None = typer.Option(None, "--manifest", help="YAML or CSV: path, subset, split, notes."),
-    subset: Literal["GL", "LL", "CD", "GL-D"] | None = typer.Option(None, "--subset",
-                                                                       help="Subset of the recordings given here."),
+    subset: Subset | None = typer.Option(None, "--subset", help="Subset of the recordings given here."),
     split: Literal["train", "val", "test"] | None = typer.Option(None, "--split",
                                                                     help="Split of the recordings given here."),
     k: int | None = typer.Option(None, "--k", help="Scans accumulated per frame.", show_default="40"),
@@ -165,42 +199,21 @@ def build_dataset(
     show_config: bool = typer.Option(False, "--show-config", help="Print the resolved build config and exit."),
 ) -> None:
     """Build the RGBXYZ dataset: accumulate, project and up-sample the LiDAR for every camera frame, label, split."""
-    from fusion_data.config import dump_yaml, load_model, validate
+    from fusion_data.config import dump_yaml
     from fusion_data.dataset.build import SKIP_REASONS
     from fusion_data.dataset.build import build_dataset as build
     from fusion_data.dataset.config import BuildConfig
-    from fusion_data.dataset.manifest import Entry, read_manifest
-    from fusion_data.errors import InputError
+    from fusion_data.dataset.request import build_entries, label_options
+    from fusion_data.overlay import overlay_config
     from fusion_data.rig import load_rig
 
-    data = (load_model(BuildConfig, config) if config else BuildConfig()).model_dump()
-    data.update({key: v for key, v in {"k": k, "method": method, "gamma": gamma, "kernel": kernel}.items()
-                 if v is not None})
-    chosen = [n for n, on in (("--labels", labels is not None), ("--auto-label", auto_label is not None),
-                              ("--truth", truth), ("--no-labels", no_labels)) if on]
-    if len(chosen) > 1:
-        raise InputError(f"choose one label source, not {' and '.join(chosen)}")
-    if labels is not None:
-        data["labels"].update(source="dir", path=str(labels))
-    elif auto_label is not None:
-        data["labels"].update(source="topic", topic=auto_label)
-    elif truth:
-        data["labels"]["source"] = "truth"
-    elif no_labels:
-        data["labels"]["source"] = "none"
-    if split_by_frame:
-        data["splits"]["by"] = "frame"
-    cfg = validate(BuildConfig, data, "command-line options")
+    cfg = overlay_config(BuildConfig, config, {
+        "k": k, "method": method, "gamma": gamma, "kernel": kernel,
+        "splits.by": "frame" if split_by_frame else None, **label_options(labels, auto_label, truth, no_labels)})
     if show_config:
         typer.echo(dump_yaml(cfg), nl=False)
         return
-    entries = read_manifest(manifest) if manifest else []
-    for path in recordings or []:
-        if not path.exists():
-            raise InputError(f"{path}: no such recording")
-        entries.append(Entry([path], subset, split))
-    if not entries:
-        raise InputError("no recordings: give recording paths or --manifest")
+    entries = build_entries(recordings or [], subset, split, manifest)
     summary = build(entries, load_rig(rig), cfg, out, resume=resume, overwrite=overwrite, workers=workers,
                     progress=_settings.progress, say=_say)
     _say(f"wrote {summary.out}: {summary.samples} samples from {summary.frames} frames in {summary.seconds:.1f} s "
@@ -223,31 +236,14 @@ def inspect(
     from fusion_data.dataset.inspect import inspect_dataset
     from fusion_data.dataset.inspect import preview as make_preview
     from fusion_data.dataset.reader import Dataset
+    from fusion_data.files import check_out_file
 
+    if preview is not None:
+        check_out_file(preview, "preview file")
     ds = Dataset(dataset)
     typer.echo(inspect_dataset(ds).text())
     if preview is not None:
         _say(f"preview: {make_preview(ds, preview)}")
-
-
-def yaml_dump(data: dict) -> str:
-    """Plain YAML of a dict, in its own key order."""
-    import yaml
-
-    return yaml.safe_dump(data, sort_keys=False)
-
-
-def _imgsz(text: str) -> tuple[int, int]:
-    """``512`` or ``672x384`` -> (width, height)."""
-    from fusion_data.errors import ConfigError
-
-    try:
-        parts = [int(v) for v in text.lower().split("x")]
-    except ValueError:
-        parts = []
-    if len(parts) not in (1, 2):
-        raise ConfigError(f"--imgsz {text!r}: expected N or WxH, e.g. 512 or 672x384")
-    return (parts[0], parts[-1])
 
 
 @app.command()
@@ -274,43 +270,29 @@ def train(
     show_config: bool = typer.Option(False, "--show-config", help="Print the resolved configs and exit."),
 ) -> None:
     """Train Gaussian YOLOv3 on the dataset's train split, validating mAP-50 on val every epoch."""
-    from fusion_train.config import ModelConfig, TrainConfig
+    from fusion_train.request import check_resume, resumed_configs, run_folder, train_configs
 
-    from fusion_data.config import dump_yaml, load_model, resolve_preset, validate
-    from fusion_data.errors import ConfigError
+    from fusion_data.config import dump_yaml
+    from fusion_data.files import yaml_dump
 
     if resume is not None:
-        given = [name for name, v in (("--modality", modality), ("--model", model != "full"),
-                                      ("--config", config != "default"),
-                                      ("--imgsz", imgsz), ("--batch", batch), ("--weights", weights),
-                                      ("--anchors", anchors != "config"), ("--seed", seed),
-                                      ("--workers", workers)) if v]
-        if given:
-            raise ConfigError(f"--resume continues a run with its own settings; drop {', '.join(given)}")
-        if out is not None and out.resolve() != resume.resolve():
-            raise ConfigError("--resume RUN writes into RUN; drop --out or give the same folder")
+        check_resume(resume, out, [name for name, given in (
+            ("--modality", modality), ("--model", model != "full"), ("--config", config != "default"),
+            ("--imgsz", imgsz), ("--batch", batch), ("--weights", weights), ("--anchors", anchors != "config"),
+            ("--seed", seed), ("--workers", workers)) if given])
         if show_config:
-            from fusion_train.checkpoint import load_checkpoint
-
-            ckpt = load_checkpoint(resume / "last.pt")
-            typer.echo(yaml_dump({"model": ckpt["model"], "train": ckpt.get("train_config")}), nl=False)
+            typer.echo(yaml_dump(resumed_configs(resume)), nl=False)
             return
-    model_cfg = load_model(ModelConfig, resolve_preset("model", model))
-    data = load_model(TrainConfig, resolve_preset("train", config)).model_dump()
-    data.update({k: v for k, v in {"epochs": epochs, "batch": batch, "workers": workers, "seed": seed}.items()
-                 if v is not None})
-    if imgsz is not None:
-        data["imgsz"] = _imgsz(imgsz)
-    cfg = validate(TrainConfig, data, "command-line options")
+    model_cfg, cfg = train_configs(model, config, {"epochs": epochs, "batch": batch, "workers": workers,
+                                                   "seed": seed, "imgsz": _imgsz(imgsz) if imgsz else None})
     if show_config:
         typer.echo(dump_yaml(model_cfg) + "---\n" + dump_yaml(cfg), nl=False)
         return
     from fusion_train.trainer import train as run
 
     modality = modality or "fused"
-    run_dir = resume if resume is not None else (out if out is not None else Path("runs") / modality)
-    summary = run(dataset, modality, model_cfg, cfg, run_dir, device=device, weights=weights,
-                  resume=resume is not None, anchors=anchors, progress=_settings.progress, say=_say,
+    summary = run(dataset, modality, model_cfg, cfg, run_folder(modality, out, resume), device=device,
+                  weights=weights, resume=resume is not None, anchors=anchors, progress=_settings.progress, say=_say,
                   tensorboard=tensorboard, epochs=epochs if resume is not None else None)
     if summary.rank != 0:
         return
@@ -318,6 +300,17 @@ def train(
     epochs_done = f"{summary.epochs} epoch" + ("s" if summary.epochs != 1 else "")
     _say(f"wrote {summary.best} and {summary.last}: {epochs_done} in {summary.seconds:.1f} s "
          f"({summary.images_per_s:.1f} img/s), {best}")
+
+
+def _subsets(text: str) -> tuple[Subset, ...]:
+    """``GL,LL`` -> ("GL", "LL"), each one of the paper's subsets."""
+    from fusion_data.errors import ConfigError
+    from fusion_data.subsets import SUBSETS
+
+    chosen = _names(text)
+    if not chosen or any(s not in SUBSETS for s in chosen):
+        raise ConfigError(f"--subsets {text!r}: choose from {', '.join(SUBSETS)}")
+    return tuple(s for s in SUBSETS if s in chosen)
 
 
 @app.command("eval")
@@ -338,44 +331,18 @@ def eval_(
 ) -> None:
     """AP per row of the paper's Table III (GL, LL, CD, SUM, GL-D+SUM) for each model; with several models,
     Table III itself."""
-    from fusion_eval.evaluate import EvalSettings, evaluate
-    from fusion_eval.table import table, to_csv, to_latex, to_markdown
+    from fusion_eval.compare import compare_models
+    from fusion_eval.evaluate import EvalSettings
+    from fusion_eval.table import to_markdown
     from fusion_train.trainer import resolve_device
 
-    from fusion_data.errors import ConfigError
-
-    chosen = tuple(s.strip() for s in subsets.split(",") if s.strip())
-    unknown = [s for s in chosen if s not in ("GL", "LL", "CD", "GL-D")]
-    if unknown or not chosen:
-        raise ConfigError(f"--subsets {subsets!r}: choose from GL, LL, CD, GL-D")
-    settings = EvalSettings(split=split, subsets=chosen, iou=iou, conf=conf, nms=nms, batch=batch, examples=examples)
-    root = out if out is not None else Path("runs") / "eval" / data.name
-    names = _unique_names(models)
-    results = []
-    for model, name in zip(models, names):
-        folder = root / name if len(models) > 1 else root
-        results.append(evaluate(model, data, settings, folder, device=resolve_device(device),
-                                progress=_settings.progress, say=_say))
-        _say(f"  results: {folder / 'results.json'}")
-    if len(results) > 1:
-        parts = table(results)
-        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
-            (root / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
-        typer.echo(f"\nTable III (mAP at IoU {iou:g}, darknet all-point, %):\n" + to_markdown(*parts))
-        _say(f"  tables: {root / 'table.md'}, .csv, .tex")
-
-
-def _unique_names(paths: list[Path]) -> list[str]:
-    """Folder names for several model files: the file name, with its folder where names repeat, numbered
-    where they still do."""
-    names = [p.name for p in paths]
-    names = [f"{p.parent.name}-{p.name}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
-    seen: dict[str, int] = {}
-    out = []
-    for n in names:
-        seen[n] = seen.get(n, 0) + 1
-        out.append(f"{n}-{seen[n]}" if names.count(n) > 1 else n)
-    return out
+    settings = EvalSettings(split=split, subsets=_subsets(subsets), iou=iou, conf=conf, nms=nms, batch=batch,
+                            examples=examples)
+    result = compare_models(models, data, settings, out if out is not None else Path("runs") / "eval" / data.name,
+                            device=resolve_device(device), progress=_settings.progress, say=_say)
+    if result.table is not None:
+        typer.echo(f"\nTable III (mAP at IoU {iou:g}, darknet all-point, %):\n" + to_markdown(*result.table))
+        _say(f"  tables: {result.table_path}, .csv, .tex")
 
 
 @app.command("table")
@@ -386,16 +353,12 @@ def table_(
         "map_darknet", "--metric", help="Cell values (darknet all-point AP is the paper's)."),
 ) -> None:
     """The paper's Table III from the results of several fusion eval runs (Markdown; CSV and LaTeX with --out)."""
-    from fusion_eval.results import read_results
-    from fusion_eval.table import table, to_csv, to_latex, to_markdown
+    from fusion_eval.table import tables_from_results, to_markdown
 
-    parts = table([read_results(p) for p in results], metric)
+    parts, written = tables_from_results(results, metric, out)
     typer.echo(to_markdown(*parts))
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
-            (out / f"table.{suffix}").write_text(text + "\n", encoding="utf-8")
-        _say(f"wrote {out / 'table.md'}, table.csv, table.tex")
+    if written is not None:
+        _say(f"wrote {written}, table.csv, table.tex")
 
 
 @app.command("export")
@@ -451,25 +414,21 @@ def demo(
     _say(f"\nreport: {summary.out / 'README.md'} (total {summary.total_seconds / 60:.1f} min)")
 
 
+
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",
                     no_args_is_help=True)
 app.add_typer(bench, name="bench")
 
 
-def _echo_json(meta: dict, rows: list, **extra: object) -> None:
-    """A benchmark's ``--json`` output: its settings, its rows (dataclasses) and any extra keys."""
-    import dataclasses
-    import json
-
-    typer.echo(json.dumps({"meta": meta, "rows": [dataclasses.asdict(r) for r in rows], **extra}, indent=1))
+def _print_report(report: BenchReport, as_json: bool) -> None:
+    typer.echo(report.to_json() if as_json else report.text())
 
 
 def _single_thread() -> None:
-    """Pin numpy's BLAS and OpenCV to one thread (before numpy is first imported)."""
-    import os
+    """Numpy's BLAS, OpenMP and numba on one thread (before numpy is first imported)."""
+    from fusion_data.bench import single_thread
 
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
+    single_thread()
 
 
 @bench.command("preprocess")
@@ -482,25 +441,9 @@ def bench_preprocess(
 ) -> None:
     """The paper's Table I on this machine: pc_pre per up-sampling method, one thread."""
     _single_thread()
-    import os
-    import platform
+    from fusion_data.preprocess.benchmark import table1_report
 
-    import cv2
-
-    from fusion_data.preprocess.benchmark import format_table, peak_memory_mb, run_table1
-
-    cv2.setNumThreads(1)
-    rows = run_table1(repeats=repeats, k=k, kernel=kernel, seed=seed)
-    peak = peak_memory_mb(k, seed)
-    if as_json:
-        meta = {"k": k, "kernel": kernel, "repeats": repeats, "seed": seed, "machine": platform.processor()
-                or platform.machine(), "cpus": os.cpu_count(), "threads": 1, "peak_memory_mb": peak}
-        _echo_json(meta, rows)
-        return
-    typer.echo(f"pc_pre, k = {k} scans, l = {kernel}, 672x376, synthetic Mid-40 frame; {repeats} runs per method, "
-               "median (IQR), one thread")
-    typer.echo(format_table(rows))
-    typer.echo(f"peak memory of one pc_pre (discretized 0.1): {peak:.1f} MB")
+    _print_report(table1_report(repeats=repeats, k=k, kernel=kernel, seed=seed), as_json)
 
 
 @bench.command("ingest")
@@ -514,24 +457,9 @@ def bench_ingest(
 ) -> None:
     """Reading speed: our reader and decoders against rosbags' raw read + numpy view of the same file."""
     _single_thread()
-    import tempfile
+    from fusion_data.ingest.benchmark import read_report
 
-    from fusion_data.ingest.benchmark import format_read_table, run_read_bench
-
-    with tempfile.TemporaryDirectory() as tmp:
-        if recording is None:
-            from fusion_data.synth.config import SynthConfig
-            from fusion_data.synth.recorder import synthesize
-
-            _say(f"writing a {duration:g} s synthetic recording ...")
-            recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
-        rows = run_read_bench(recording, topic, repeats=repeats)
-    if as_json:
-        _echo_json({"topic": topic, "repeats": repeats}, rows)
-        return
-    typer.echo(f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
-               "page cache warm")
-    typer.echo(format_read_table(rows))
+    _print_report(read_report(recording, topic, duration, repeats, say=_say), as_json)
 
 
 @bench.command("build")
@@ -550,48 +478,10 @@ def bench_build(
 ) -> None:
     """Build speed (samples/s by worker count) and automatic-label IoU, on synthetic recordings by default."""
     _single_thread()
-    import tempfile
+    from fusion_data.dataset.bench_build import build_report
 
-    from fusion_data.dataset.benchmark import format_build_table, label_agreement, run_build_bench, synth_recordings
-    from fusion_data.dataset.config import BuildConfig
-    from fusion_data.errors import InputError
-    from fusion_data.rig import load_rig
-
-    try:
-        counts = [int(w) for w in workers.split(",")]
-    except ValueError:
-        raise InputError(f"--workers {workers!r}: give worker counts such as 1,2") from None
-    cfg = BuildConfig(k=k)
-    the_rig = load_rig(rig)
-    with tempfile.TemporaryDirectory() as tmp:
-        if not recordings:
-            _say(f"writing {count} synthetic recordings of {duration:g} s ...")
-            recordings = synth_recordings(Path(tmp), count, duration)
-        rows = run_build_bench(recordings, the_rig, cfg, counts, repeats=repeats, folder=Path(tmp))
-        agree = None
-        if labels:
-            if the_rig.topics.target_pose is None:
-                raise InputError(f"rig {rig}: no target_pose topic to label from; use --no-labels")
-            agree = label_agreement(recordings[0], the_rig, cfg, the_rig.topics.target_pose, folder=Path(tmp))
-        if as_json:
-            import dataclasses
-
-            _echo_json({"k": k, "repeats": repeats, "recordings": len(recordings)}, rows,
-                       labels=dataclasses.asdict(agree) if agree else None)
-            return
-        typer.echo(f"build-dataset of {len(recordings)} recording(s), k = {k}, {cfg.method} gamma {cfg.gamma}, "
-                   f"l = {cfg.kernel}, 672x376; median of {repeats}")
-        typer.echo(format_build_table(rows))
-        if agree is not None:
-            typer.echo(f"automatic labels of {recordings[0].name}: mean IoU {agree.mean_iou:.3f} with the ground "
-                       f"truth over {agree.boxes} boxes of 10 px or more ({agree.missed} missed)")
-
-
-def _threads(n: int) -> None:
-    """Torch intra-op threads for a benchmark (before any work)."""
-    import torch
-
-    torch.set_num_threads(n)
+    _print_report(build_report(recordings or (), count, duration, _int_list(workers, "--workers", "1,2"), rig, k,
+                               repeats, labels, say=_say), as_json)
 
 
 @bench.command("model")
@@ -607,23 +497,9 @@ def bench_model(
 ) -> None:
     """Forward latency per modality, fp32 and bf16 autocast (and ONNX Runtime), next to the paper's 322.58 ms on a
     Xavier NX."""
-    from fusion_train.benchmark import format_latency_table, model_latency, onnx_latency
-    from fusion_train.config import ModelConfig
-    from fusion_train.trainer import resolve_device
+    from fusion_train.benchmark import latency_report
 
-    from fusion_data.config import load_model, resolve_preset
-
-    _threads(threads)
-    cfg = load_model(ModelConfig, resolve_preset("model", model))
-    rows = model_latency(cfg, _imgsz(imgsz), tuple(modalities.split(",")), repeats=repeats,
-                         device=resolve_device(device))
-    if onnx:
-        rows += [onnx_latency(cfg, _imgsz(imgsz), m, repeats=repeats, threads=threads) for m in modalities.split(",")]
-    if as_json:
-        _echo_json({"threads": threads, "repeats": repeats, "device": device}, rows)
-        return
-    typer.echo(f"batch-1 forward, {cfg.name} model, {device}, {threads} threads; median of {repeats} after 3 warm-ups")
-    typer.echo(format_latency_table(rows))
+    _print_report(latency_report(model, _imgsz(imgsz), _names(modalities), repeats, threads, device, onnx), as_json)
 
 
 @bench.command("train")
@@ -641,45 +517,11 @@ def bench_train(
 ) -> None:
     """Training images/s per model on random inputs, and the data loader's images/s on a dataset (from disk with
     each worker count, and from memory)."""
-    import tempfile
+    from fusion_train.benchmark import throughput_report
 
-    from fusion_train.benchmark import format_throughput_table, loader_throughput, train_throughput
-    from fusion_train.config import ModelConfig
-    from fusion_train.trainer import resolve_device
-
-    from fusion_data.config import load_model, resolve_preset
-    from fusion_data.errors import InputError
-
-    _threads(threads)
-    size = _imgsz(imgsz)
-    dev = resolve_device(device)
-    try:
-        counts = [int(w) for w in workers.split(",")]
-    except ValueError:
-        raise InputError(f"--workers {workers!r}: give worker counts such as 0,2") from None
-    rows = [train_throughput(load_model(ModelConfig, resolve_preset("model", m)), size, batch, steps, device=dev,
-                             amp=amp) for m in models.split(",")]
-    with tempfile.TemporaryDirectory() as tmp:
-        if dataset is None:
-            from fusion_data.dataset.benchmark import synth_recordings
-            from fusion_data.dataset.build import build_dataset
-            from fusion_data.dataset.config import BuildConfig
-            from fusion_data.dataset.manifest import Entry
-            from fusion_data.rig import load_rig
-
-            _say("writing a synthetic 4 s recording and its dataset for the loader ...")
-            rec = synth_recordings(Path(tmp), 1, 4.0)[0]
-            dataset = Path(tmp) / "ds"
-            build_dataset([Entry([rec], "GL", "train", name="flight")], load_rig("bit-mid40-zed2"), BuildConfig(k=10),
-                          dataset)
-        rows += [loader_throughput(dataset, size, batch, w) for w in counts]
-        rows.append(loader_throughput(dataset, size, batch, 0, cached=True))
-    if as_json:
-        _echo_json({"threads": threads, "steps": steps, "device": device, "amp": amp}, rows)
-        return
-    typer.echo(f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
-               f"median of {steps}; loader: augmented training batches from {dataset.name if dataset else '-'}")
-    typer.echo(format_throughput_table(rows))
+    counts = _int_list(workers, "--workers", "0,2")
+    _print_report(throughput_report(dataset, _names(models), _imgsz(imgsz), batch, steps, counts, threads, device,
+                                    amp, say=_say), as_json)
 
 
 @bench.command("eval")
@@ -690,31 +532,9 @@ def bench_eval(
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """AP computation time against pycocotools on the same synthetic detections."""
-    from fusion_eval.benchmark import format_metric_table, run_metric_bench
+    from fusion_eval.benchmark import metric_report
 
-    from fusion_data.errors import ConfigError
-
-    try:
-        import pycocotools  # noqa: F401
-    except ImportError:
-        raise ConfigError("bench eval compares with pycocotools: pip install pycocotools") from None
-    rows = run_metric_bench(images, per_image, repeats)
-    if as_json:
-        _echo_json({"images": images, "per_image": per_image, "repeats": repeats}, rows)
-        return
-    typer.echo(f"{images} images, {per_image} detections each, one class; median of {repeats} (pycocotools once)")
-    typer.echo(format_metric_table(rows))
-
-
-#: What ``fusion bench all`` runs: each benchmark at sizes that finish in minutes on a 2-core CPU.
-BENCH_ALL = {
-    "preprocess": ["--repeats", "10"],
-    "ingest": ["--duration", "5"],
-    "build": ["--count", "2", "--duration", "5"],
-    "model": ["--repeats", "5"],
-    "train": ["--models", "nano,full", "--batch", "4", "--steps", "3"],
-    "eval": [],
-}
+    _print_report(metric_report(images, per_image, repeats), as_json)
 
 
 @bench.command("all")
@@ -724,41 +544,85 @@ def bench_all(
 ) -> None:
     """Every benchmark, one after another, each in its own process (each pins its own threads)."""
     import json
-    import subprocess
 
-    from fusion_data.errors import ConfigError, StateError
+    from fusion_eval.bench_all import run_all
 
-    names = [n.strip() for n in only.split(",") if n.strip()]
-    unknown = [n for n in names if n not in BENCH_ALL]
-    if unknown:
-        raise ConfigError(f"--only {only!r}: unknown benchmark {unknown[0]!r} (choose from {', '.join(BENCH_ALL)})")
-    collected = {}
-    for name in names:
-        cmd = [sys.executable, "-m", "fusion_cli.cli", "-q", "bench", name, *BENCH_ALL[name]]
-        if as_json:
-            r = subprocess.run([*cmd, "--json"], capture_output=True, text=True, check=False)
-            if r.returncode:
-                raise StateError(f"bench {name} failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
-            collected[name] = json.loads(r.stdout)
-            continue
-        typer.echo(f"\n## fusion bench {name} {' '.join(BENCH_ALL[name])}\n")
-        if subprocess.run(cmd, check=False).returncode:
-            raise StateError(f"bench {name} failed")
-    if as_json:
+    collected = run_all(_names(only), as_json, echo=typer.echo)
+    if collected is not None:
         typer.echo(json.dumps(collected, indent=1))
 
 
-def main() -> None:
-    """Console entry point: runs the app, turning library errors into one line and exit status 2."""
-    from fusion_data.errors import FusionError
+# -- the entry point: every failure as one line ---------------------------------------------------------------
+
+
+def _param_name(param: Any) -> str:
+    """``--batch`` for an option, ``DATASET`` for an argument."""
+    if getattr(param, "param_type_name", "") == "option" and param.opts:
+        return str(param.opts[0])
+    return str(param.human_readable_name)
+
+
+def _usage_line(err: Any) -> str:
+    """A usage error (a bad, missing or unknown option or argument) as one line, with where to find help."""
+    from typer._click.exceptions import BadParameter, MissingParameter
+
+    message = err.format_message()
+    if isinstance(err, BadParameter) and not isinstance(err, MissingParameter) and err.param is not None:
+        text = err.message.removeprefix("Value error, ")  # typer's wording of a failed choice
+        text = text[:1].lower() + text[1:] if text[1:2].islower() else text
+        message = f"{_param_name(err.param)}: {text}"
+    message = " ".join(message.split()).rstrip(".")
+    ctx = getattr(err, "ctx", None)
+    return message + (f" (see '{ctx.command_path} --help')" if ctx is not None else "")
+
+
+def _os_error_line(err: OSError) -> str:
+    """``PATH: cause`` of a file-system error that no command turned into the project's error."""
+    from fusion_data.files import os_error_cause
+
+    where = err.filename if err.filename not in (None, "") else None
+    return f"{where}: {os_error_cause(err)}" if where is not None else os_error_cause(err)
+
+
+def _fail(prefix: str, message: str, status: int) -> int:
+    typer.echo(f"fusion: {prefix}{': ' if message else ''}{message}", err=True)
+    return status
+
+
+def run(args: Sequence[str]) -> int:
+    """Run the command line ``args``; its exit status (0, 2 for an error, 130 when interrupted).
+
+    Errors are printed on stderr as one line; with ``--debug`` the library's
+    and the file system's errors raise instead (Python shows the traceback).
+    """
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
+    from fusion_data.errors import FusionError, Interrupted
 
     try:
-        app()
-    except FusionError as err:
+        status = typer.main.get_command(app).main(args=list(args), prog_name="fusion", standalone_mode=False)
+    except NoArgsIsHelpError as err:  # the help is the answer (typer has printed it already when it renders it)
+        if err.format_message().strip():
+            typer.echo(err.format_message())
+        return err.exit_code
+    except ClickException as err:
+        return _fail("error", _usage_line(err), err.exit_code)
+    except (KeyboardInterrupt, typer.Abort):
+        return _fail("interrupted", "", 130)
+    except (FusionError, OSError) as err:
         if _settings.debug:
             raise
-        typer.echo(f"fusion: error: {err}", err=True)
-        sys.exit(2)
+        if isinstance(err, Interrupted):
+            return _fail("interrupted", str(err), 130)
+        return _fail("error", _os_error_line(err) if isinstance(err, OSError) else str(err), 2)
+    if status == 130:  # typer turns Ctrl-C inside a command into exit status 130
+        return _fail("interrupted", "", 130)
+    return status if isinstance(status, int) else 0
+
+
+def main() -> None:
+    """Console entry point: :func:`run` on this process's arguments."""
+    sys.exit(run(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -20,6 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from fusion_train.metrics import coco101_ap, match, mean_ap, summary
 
+from fusion_data.bench import BenchReport
+from fusion_data.errors import ConfigError
+
 
 @dataclass
 class MetricRow:
@@ -96,3 +99,19 @@ def format_metric_table(rows: list[MetricRow]) -> str:
         ratio = f"{ref.median_s / r.median_s:.0f}x" if ref is not None and r is not ref else "-"
         lines.append(f"| {r.what} | {r.median_s:.3f} | {r.value:.6f} | {ratio} |")
     return "\n".join(lines)
+
+
+def metric_report(images: int = 5000, per_image: int = 20, repeats: int = 3) -> BenchReport:
+    """``fusion bench eval``: :func:`run_metric_bench` with pycocotools as the reference.
+
+    Raises:
+        ConfigError: pycocotools is not installed.
+    """
+    try:
+        import pycocotools  # noqa: F401 - only whether it is there
+    except ImportError as err:
+        raise ConfigError("bench eval compares with pycocotools: pip install pycocotools") from err
+    rows = run_metric_bench(images, per_image, repeats)
+    return BenchReport({"images": images, "per_image": per_image, "repeats": repeats}, rows, [
+        f"{images} images, {per_image} detections each, one class; median of {repeats} (pycocotools once)",
+        format_metric_table(rows)])

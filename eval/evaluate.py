@@ -8,7 +8,8 @@ GL-D+SUM; see :mod:`fusion_eval.rows`) and per class: darknet's AP
 (all-point, the headline), VOC 11-point AP, and COCO's AP50, AP75 and
 AP50:95 (101 points), with the counts.
 
-Written to the output folder:
+Written to the output folder, whole or not at all (staged beside it, then
+moved over an earlier evaluation's files):
 
 - ``results.json``: every number, thresholds, counts, the model's and the
   dataset's identity (format ``fusion-eval-results``, version 1);
@@ -22,7 +23,7 @@ Written to the output folder:
 
 from __future__ import annotations
 
-import shutil
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 from fusion_eval.plots import annotate, pr_curve_png
-from fusion_eval.results import write_results
+from fusion_eval.results import DatasetIdentity, EvalResults, ModelIdentity, RowResult, Thresholds, write_results
 from fusion_eval.rows import rows_for
 from fusion_eval.runner import Runner, load_runner
 from fusion_train.data import DetectionDataset, load_raw
@@ -38,27 +39,40 @@ from fusion_train.metrics import all_point_ap, match, summary
 from fusion_train.predict import predict
 from fusion_train.predict import truths as read_truths
 
-from fusion_data.dataset.format import write_atomic, write_png
-from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import InputError
+from fusion_data.dataset.format import write_png
+from fusion_data.dataset.reader import Dataset, SampleRow
+from fusion_data.errors import ConfigError, InputError
+from fusion_data.files import atomic_write, check_out_dir, os_error_cause
+from fusion_data.staging import staged_folder
+from fusion_data.subsets import SUBSETS, Subset
 
 EXAMPLE_THRESHOLD = 0.25
 #: Detections kept per image after NMS, best first (darknet keeps all above the threshold; a cap bounds an
 #: untrained model, which scores every anchor; 300 is three times COCO's 100 and far above any real scene).
 MAX_DET = 300
+COCO_MAX_DETS = 100
 
 
 @dataclass
 class EvalSettings:
-    """Thresholds and selection of one evaluation."""
+    """Thresholds and selection of one evaluation.
+
+    Raises:
+        ConfigError: a subset that is not one of the paper's, or no subset.
+    """
 
     split: str = "test"
-    subsets: tuple[str, ...] = ("GL", "LL", "CD", "GL-D")
+    subsets: tuple[Subset, ...] = SUBSETS
     iou: float = 0.5
     conf: float = 0.005
     nms: float = 0.45
     batch: int = 8
     examples: int = 2
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.subsets if s not in SUBSETS]
+        if unknown or not self.subsets:
+            raise ConfigError(f"subsets {','.join(self.subsets) or '(none)'}: choose from {', '.join(SUBSETS)}")
 
 
 def check_compatible(runner: Runner, ds: Dataset) -> None:
@@ -72,72 +86,72 @@ def check_compatible(runner: Runner, ds: Dataset) -> None:
         raise InputError(f"{runner.path}: classes {runner.classes} differ from {ds.root}'s {ds.classes}")
 
 
-def dataset_identity(ds: Dataset, split: str) -> dict:
+def dataset_identity(ds: Dataset, split: str) -> DatasetIdentity:
     """Path, fingerprint, split and the build settings that label a Table III column."""
     build = ds.meta.get("build", {}) or {}
-    return {"path": str(ds.root.resolve()), "name": ds.root.name, "fingerprint": ds.meta.get("fingerprint"),
-            "split": split, "method": build.get("method"), "gamma": build.get("gamma"),
-            "kernel": build.get("kernel"), "k": build.get("k"), "classes": ds.classes}
+    return DatasetIdentity(path=str(ds.root.resolve()), name=ds.root.name, fingerprint=ds.meta.get("fingerprint"),
+                           split=split, method=build.get("method"), gamma=build.get("gamma"),
+                           kernel=build.get("kernel"), k=build.get("k"), classes=ds.classes)
 
 
-def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out: str | Path,
-             device: str = "cpu", progress: bool = False, runner: Runner | None = None,
-             say: Callable[[str], None] | None = None) -> dict:
-    """Evaluate one model file on a dataset split and write the results folder; returns the results dict.
-
-    Raises:
-        InputError: unreadable model or dataset, an incompatible model, or a split without samples.
-    """
-    t0 = time.perf_counter()
-    runner = runner or load_runner(model, device)
-    ds = Dataset(dataset)
-    check_compatible(runner, ds)
+def _select(ds: Dataset, settings: EvalSettings) -> list[SampleRow]:
+    """The split's samples of the chosen subsets; none is an error that lists what the dataset has."""
     rows = ds.select(split=settings.split, subsets=list(settings.subsets))
     if not rows:
         have = sorted({(r.split, r.subset) for r in ds.rows})
         raise InputError(f"{ds.root}: no samples in split {settings.split!r} of subsets "
                          f"{','.join(settings.subsets)} (the dataset has: "
                          f"{', '.join(f'{sp}/{su}' for sp, su in have) or 'nothing'})")
+    return rows
+
+
+def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out: str | Path,
+             device: str = "cpu", progress: bool = False, runner: Runner | None = None,
+             say: Callable[[str], None] | None = None) -> EvalResults:
+    """Evaluate one model file on a dataset split and write the results folder; returns the results.
+
+    The folder is written whole or not at all: its files are staged beside it
+    and replace an earlier evaluation's only once all are written
+    (``results.json`` last).
+
+    Raises:
+        StateError: ``out`` is a file or cannot be written (checked before any work).
+        InputError: unreadable model or dataset, an incompatible model, a split without samples, or
+            the results cannot be written (a full disk; an earlier evaluation in ``out`` is kept).
+    """
+    t0 = time.perf_counter()
+    out = check_out_dir(out, "evaluation folder")
+    runner = runner or load_runner(model, device)
+    ds = Dataset(dataset)
+    check_compatible(runner, ds)
+    rows = _select(ds, settings)
     data = DetectionDataset(ds, rows, runner.modality, runner.normalization, runner.imgsz, None)
     dets = [det for _, det in predict(runner.decoded, data, settings.batch, settings.conf, settings.nms,
                                       max_det=MAX_DET, progress=f"eval {runner.path.name}" if progress else None)]
     truths = [read_truths(data, i) for i in range(len(rows))]
     subset_of = np.array([r.subset for r in rows])
-    present = set(subset_of.tolist())
-    n_classes = len(ds.classes)
-    out = Path(out)
-    for sub in ("pr", "examples"):  # figures of an earlier evaluation in this folder would mix with these
-        shutil.rmtree(out / sub, ignore_errors=True)
-    (out / "pr").mkdir(parents=True, exist_ok=True)
-    table = row_summaries(dets, truths, subset_of, n_classes, settings.iou)
-    for name, subsets in rows_for(present).items():
-        idx = np.nonzero(np.isin(subset_of, subsets))[0]
-        d = [dets[i][:, :6] for i in idx]
-        g = [truths[i] for i in idx]
-        curves = []
-        for c in range(n_classes):
-            curve = match(d, g, c, (settings.iou,))[0]
-            rec, prec = curve.recall_precision() if curve.n_truth else (np.zeros(0), np.zeros(0))
-            ap = all_point_ap(rec, prec) if curve.n_truth and len(rec) else (0.0 if curve.n_truth else None)
-            curves.append((ds.classes[c], rec, prec, ap))
-        pr_curve_png(out / "pr" / f"{name}.png", curves, f"{runner.path.name}: {name} (IoU {settings.iou:g})")
-    results = {
-        "model": runner.identity(), "dataset": dataset_identity(ds, settings.split),
-        "thresholds": {"iou": settings.iou, "conf": settings.conf, "nms": settings.nms, "max_det": MAX_DET,
-                       "coco_max_dets": 100},
-        "counts": {s: int((subset_of == s).sum()) for s in sorted(present)},
-        "rows": table, "seconds": time.perf_counter() - t0, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
-    _write_coco(out, ds, rows, dets, truths)
-    _write_examples(out / "examples", ds, data, dets, truths, subset_of, settings.examples)
-    write_results(out / "results.json", results)
+    results = EvalResults(
+        model=ModelIdentity.model_validate(runner.identity()), dataset=dataset_identity(ds, settings.split),
+        thresholds=Thresholds(iou=settings.iou, conf=settings.conf, nms=settings.nms, max_det=MAX_DET,
+                              coco_max_dets=COCO_MAX_DETS),
+        counts={s: int((subset_of == s).sum()) for s in sorted(set(subset_of.tolist()))},
+        rows=row_summaries(dets, truths, subset_of, len(ds.classes), settings.iou),
+        seconds=time.perf_counter() - t0, created=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    try:
+        with staged_folder(out, last="results.json") as stage:
+            _write_pr_curves(stage / "pr", runner, ds, dets, truths, subset_of, settings.iou)
+            _write_coco(stage, ds, rows, dets, truths)
+            _write_examples(stage / "examples", ds, data, dets, truths, subset_of, settings.examples)
+            write_results(stage / "results.json", results)
+    except OSError as err:
+        raise InputError(f"{out}: cannot write the evaluation: {os_error_cause(err)}") from err
     if say is not None:
         say(format_rows(results))
     return results
 
 
 def row_summaries(dets: list[np.ndarray], truths: list[np.ndarray], subset_of: np.ndarray, n_classes: int,
-                  iou: float = 0.5) -> dict[str, dict]:
+                  iou: float = 0.5) -> dict[str, RowResult]:
     """Every Table III row computable from the subsets present: the metrics summary of its pooled images.
 
     Args:
@@ -149,31 +163,48 @@ def row_summaries(dets: list[np.ndarray], truths: list[np.ndarray], subset_of: n
     for name, subsets in rows_for(set(np.asarray(subset_of).tolist())).items():
         idx = np.nonzero(np.isin(subset_of, subsets))[0]
         s = summary([dets[i][:, :6] for i in idx], [truths[i] for i in idx], n_classes, iou)
-        s["subsets"] = list(subsets)
-        out[name] = s
+        out[name] = RowResult.model_validate({**s, "subsets": list(subsets)})
     return out
 
 
-def format_rows(results: dict) -> str:
-    """The rows of one results dict as a small Markdown table (AP in percent)."""
-    iou = results["thresholds"]["iou"]
-    title = (f"{results['model']['name']} ({results['model']['modality']}) on {results['dataset']['name']} "
-             f"{results['dataset']['split']}, IoU {iou:g}")
+def format_rows(results: EvalResults) -> str:
+    """The rows of one evaluation as a small Markdown table (AP in percent)."""
+    iou = results.thresholds.iou
+    title = (f"{results.model.name} ({results.model.modality}) on {results.dataset.name} "
+             f"{results.dataset.split}, IoU {iou:g}")
     header = (f"| row | images | targets | detections | AP{100 * iou:g} darknet | AP{100 * iou:g} COCO | "
               "AP50:95 COCO |")
-    lines = [title, header,
-             "|---|---|---|---|---|---|---|"]
-    for name, r in results["rows"].items():
-        def pct(v: float | None) -> str:
-            return "-" if v is None else f"{100 * v:.2f}"
-        lines.append(f"| {name} | {r['images']} | {r['ground_truth']} | {r['detections']} | {pct(r['map_darknet'])} "
-                     f"| {pct(r['map_coco'])} | {pct(r['map_coco_50_95'])} |")
+    lines = [title, header, "|---|---|---|---|---|---|---|"]
+    for name, r in results.rows.items():
+        lines.append(f"| {name} | {r.images} | {r.ground_truth} | {r.detections} | {_pct(r.map_darknet)} "
+                     f"| {_pct(r.map_coco)} | {_pct(r.map_coco_50_95)} |")
     return "\n".join(lines)
 
 
-def _write_coco(out: Path, ds: Dataset, rows: list, dets: list[np.ndarray], truths: list[np.ndarray]) -> None:
-    import json
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{100 * v:.2f}"
 
+
+def _write_pr_curves(folder: Path, runner: Runner, ds: Dataset, dets: list[np.ndarray], truths: list[np.ndarray],
+                     subset_of: np.ndarray, iou: float) -> None:
+    """``folder/<row>.png``: per row of Table III, precision over recall of each class."""
+    folder.mkdir()
+    for name, subsets in rows_for(set(subset_of.tolist())).items():
+        idx = np.nonzero(np.isin(subset_of, subsets))[0]
+        d = [dets[i][:, :6] for i in idx]
+        g = [truths[i] for i in idx]
+        curves = []
+        for c in range(len(ds.classes)):
+            curve = match(d, g, c, (iou,))[0]
+            rec, prec = curve.recall_precision() if curve.n_truth else (np.zeros(0), np.zeros(0))
+            ap = all_point_ap(rec, prec) if curve.n_truth and len(rec) else (0.0 if curve.n_truth else None)
+            curves.append((ds.classes[c], rec, prec, ap))
+        pr_curve_png(folder / f"{name}.png", curves, f"{runner.path.name}: {name} (IoU {iou:g})")
+
+
+def _write_coco(out: Path, ds: Dataset, rows: list[SampleRow], dets: list[np.ndarray],
+                truths: list[np.ndarray]) -> None:
+    """COCO annotations of the evaluated images and COCO results of the detections (with their sigmas)."""
     images = [{"id": i + 1, "file_name": r.rgb, "sample_id": r.id, "subset": r.subset, "width": ds.width,
                "height": ds.height} for i, r in enumerate(rows)]
     categories = [{"id": c + 1, "name": n} for c, n in enumerate(ds.classes)]
@@ -183,12 +214,12 @@ def _write_coco(out: Path, ds: Dataset, rows: list, dets: list[np.ndarray], trut
             anns.append({"id": k, "image_id": i + 1, "category_id": int(c) + 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": (x1 - x0) * (y1 - y0), "iscrowd": 0})
             k += 1
-    write_atomic(out / "ground_truth.coco.json",
+    atomic_write(out / "ground_truth.coco.json",
                  json.dumps({"images": images, "annotations": anns, "categories": categories}).encode())
     res = [{"image_id": i + 1, "category_id": int(c) + 1, "bbox": [x0, y0, x1 - x0, y1 - y0], "score": s,
             "sigmas": [sx, sy, sw, sh]}
            for i, d in enumerate(dets) for x0, y0, x1, y1, s, c, sx, sy, sw, sh in d.tolist()]
-    write_atomic(out / "detections.coco.json", json.dumps(res).encode())
+    atomic_write(out / "detections.coco.json", json.dumps(res).encode())
 
 
 def _errors(det: np.ndarray, truth: np.ndarray) -> int:
@@ -205,11 +236,12 @@ def _errors(det: np.ndarray, truth: np.ndarray) -> int:
 
 def _write_examples(folder: Path, ds: Dataset, data: DetectionDataset, dets: list[np.ndarray],
                     truths: list[np.ndarray], subset_of: np.ndarray, n: int) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
+    """Per subset the ``n`` images with the fewest and the ``n`` with the most errors, annotated."""
+    folder.mkdir()
     for subset in sorted(set(subset_of.tolist())):
         idx = np.nonzero(subset_of == subset)[0]
         errors = {int(i): _errors(dets[i], truths[i]) for i in idx}
-        order = sorted(errors, key=errors.get)  # stable: ties keep the dataset's order
+        order = sorted(errors, key=lambda i: errors[i])  # stable: ties keep the dataset's order
         picks = [("best", i) for i in order[:n]] + [("worst", i) for i in order[::-1][:n] if i not in order[:n]]
         for kind, i in picks:
             bgr, _, _ = load_raw(ds, data.rows[i])

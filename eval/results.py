@@ -1,28 +1,156 @@
-"""The results file of one evaluation (``results.json``): writing, reading and its format version."""
+"""The results of one evaluation as typed records, and their file (``results.json``, format version 1).
+
+:class:`EvalResults` holds what ``fusion eval`` measured: the model's and the
+dataset's identity, the thresholds, the image counts per subset and one
+:class:`RowResult` per row of Table III (with a :class:`ClassResult` per
+class). ``to_json`` gives the document written to ``results.json`` (keys in
+the order of the fields, ``format`` and ``format_version`` first);
+``from_json`` validates a document read back, so a hand-edited or foreign
+file is one error naming the key that is wrong.
+"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any, Literal
 
-from fusion_data.dataset.format import write_atomic
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from fusion_data.config import format_validation_error
 from fusion_data.errors import InputError
+from fusion_data.files import atomic_write
 
 RESULTS_FORMAT = "fusion-eval-results"
 RESULTS_VERSION = 1
 
-
-def write_results(path: Path, results: dict) -> None:
-    """``results`` (format fields added) as indented JSON, atomically."""
-    doc = {"format": RESULTS_FORMAT, "format_version": RESULTS_VERSION, **results}
-    write_atomic(path, json.dumps(doc, indent=1).encode())
+#: The metrics a Table III cell can show (fields of :class:`RowResult`).
+Metric = Literal["map_darknet", "map_voc11", "map_coco", "map75_coco", "map_coco_50_95"]
 
 
-def read_results(path: str | Path) -> dict:
+class _Record(BaseModel):
+    """A part of a results document: every key required, no unknown key, not changed after it is made."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class ModelIdentity(_Record):
+    """The evaluated model file and the metadata it was run with."""
+
+    path: str
+    name: str
+    kind: str  # checkpoint, onnx or torchscript
+    sha256: str
+    modality: str
+    channels: list[str]
+    classes: list[str]
+    imgsz: list[int]
+    normalization: dict[str, Any]
+
+
+class DatasetIdentity(_Record):
+    """The evaluated dataset and split, with the build settings that label a Table III column."""
+
+    path: str
+    name: str
+    fingerprint: str | None
+    split: str
+    method: str | None
+    gamma: float | None
+    kernel: int | None
+    k: int | None
+    classes: list[str]
+
+
+class Thresholds(_Record):
+    """The thresholds of the evaluation."""
+
+    iou: float
+    conf: float
+    nms: float
+    max_det: int
+    coco_max_dets: int
+
+
+class ClassResult(_Record):
+    """One class of one row: counts, the APs (``None`` without ground truth) and the final recall."""
+
+    class_index: int = Field(alias="class")
+    ground_truth: int
+    detections: int
+    true_positives: int
+    ap_darknet: float | None
+    ap_voc11: float | None
+    ap_coco: float | None
+    ap75_coco: float | None
+    ap_coco_50_95: float | None
+    recall: float | None
+
+
+class RowResult(_Record):
+    """One row of Table III: the mean APs over the classes, the counts, the classes and the pooled subsets."""
+
+    map_darknet: float | None
+    map_voc11: float | None
+    map_coco: float | None
+    map75_coco: float | None
+    map_coco_50_95: float | None
+    images: int
+    ground_truth: int
+    detections: int
+    per_class: list[ClassResult]
+    subsets: list[str]
+
+    def metric(self, name: Metric) -> float | None:
+        """The value of one metric (a Table III cell)."""
+        return getattr(self, name)
+
+
+class EvalResults(_Record):
+    """Everything one evaluation measured."""
+
+    model: ModelIdentity
+    dataset: DatasetIdentity
+    thresholds: Thresholds
+    counts: dict[str, int]
+    rows: dict[str, RowResult]
+    seconds: float
+    created: str
+
+    def to_json(self) -> dict[str, Any]:
+        """The ``results.json`` document."""
+        return {"format": RESULTS_FORMAT, "format_version": RESULTS_VERSION,
+                **self.model_dump(mode="json", by_alias=True)}
+
+    @classmethod
+    def from_json(cls, doc: Any, source: str) -> EvalResults:
+        """A ``results.json`` document read back.
+
+        Raises:
+            InputError: not a fusion results document, another format version, or a key missing or wrong.
+        """
+        if not isinstance(doc, dict) or doc.get("format") != RESULTS_FORMAT:
+            raise InputError(f"{source}: not a fusion results file (no '{RESULTS_FORMAT}' format field)")
+        if doc.get("format_version") != RESULTS_VERSION:
+            raise InputError(f"{source}: results format version {doc.get('format_version')}, this fusion reads "
+                             f"version {RESULTS_VERSION}")
+        body = {k: v for k, v in doc.items() if k not in ("format", "format_version")}
+        try:
+            return cls.model_validate(body)
+        except ValidationError as err:
+            raise InputError(format_validation_error(err, cls, source)) from err
+
+
+def write_results(path: Path, results: EvalResults) -> None:
+    """``results`` as indented JSON, atomically."""
+    atomic_write(path, json.dumps(results.to_json(), indent=1).encode())
+
+
+def read_results(path: str | Path) -> EvalResults:
     """A results file (or the ``results.json`` in a folder).
 
     Raises:
-        InputError: missing, not JSON, not a fusion results file, or of another format version.
+        InputError: missing, not JSON, not a fusion results file, of another format version, or malformed.
     """
     path = Path(path)
     if path.is_dir():
@@ -32,13 +160,5 @@ def read_results(path: str | Path) -> dict:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: not JSON ({err})") from None
-    if not isinstance(doc, dict) or doc.get("format") != RESULTS_FORMAT:
-        raise InputError(f"{path}: not a fusion results file (no '{RESULTS_FORMAT}' format field)")
-    if doc.get("format_version") != RESULTS_VERSION:
-        raise InputError(f"{path}: results format version {doc.get('format_version')}, this fusion reads "
-                         f"version {RESULTS_VERSION}")
-    for key in ("model", "dataset", "rows"):
-        if key not in doc:
-            raise InputError(f"{path}: results without '{key}'")
-    return doc
+        raise InputError(f"{path}: not JSON ({err})") from err
+    return EvalResults.from_json(doc, str(path))

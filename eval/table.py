@@ -12,20 +12,27 @@ vision-only, LiDAR-only, then the fused columns. Cells are mAP-50 in percent
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
+from fusion_eval.results import EvalResults, Metric, read_results
 from fusion_eval.rows import ROWS
+
+from fusion_data.files import atomic_write, check_out_dir, fs_error
 
 _ORDER = {"rgb": 0, "xyz": 1, "fused": 2}
 
+#: (column labels, row names, cells): Table III, ready for each format.
+Table = tuple[list[str], list[str], list[list[str]]]
 
-def column_label(results: dict) -> str:
-    """The Table III column of one results dict."""
-    modality = results["model"]["modality"]
+
+def column_label(results: EvalResults) -> str:
+    """The Table III column of one evaluation."""
+    modality = results.model.modality
     if modality == "rgb":
         return "vision-only"
     if modality == "xyz":
         return "LiDAR-only"
-    method, gamma = results["dataset"].get("method"), results["dataset"].get("gamma")
+    method, gamma = results.dataset.method, results.dataset.gamma
     if method == "reordered":
         return "fused (smooth)"
     if method == "discretized":
@@ -33,39 +40,74 @@ def column_label(results: dict) -> str:
     return f"fused ({method})" if method else "fused"
 
 
-def _column_key(results: dict) -> tuple:
+def _column_key(results: EvalResults) -> tuple[int, int, float, str]:
     """The paper's order: vision-only, LiDAR-only, fused smooth, then fused by increasing gamma."""
-    method = results["dataset"].get("method")
-    gamma = results["dataset"].get("gamma") or 0.0
-    return (_ORDER.get(results["model"]["modality"], 3), {"reordered": 0, "discretized": 1}.get(method, 2),
+    method = results.dataset.method
+    gamma = results.dataset.gamma or 0.0
+    return (_ORDER.get(results.model.modality, 3), {"reordered": 0, "discretized": 1}.get(method or "", 2),
             float(gamma), column_label(results))
 
 
-def table(results: Sequence[dict], metric: str = "map_darknet") -> tuple[list[str], list[str], list[list[str]]]:
+def table(results: Sequence[EvalResults], metric: Metric = "map_darknet") -> Table:
     """(column labels, row names, cells) with the paper's column order; a label seen twice gets the model name."""
     ordered = sorted(results, key=_column_key)
     labels = [column_label(r) for r in ordered]
-    labels = [f"{lab} [{r['model']['name']}]" if labels.count(lab) > 1 else lab for lab, r in zip(labels, ordered)]
+    labels = [f"{lab} [{r.model.name}]" if labels.count(lab) > 1 else lab
+              for lab, r in zip(labels, ordered, strict=True)]
     seen: dict[str, int] = {}
     for i, lab in enumerate(labels):  # still equal (same label and model name): number them
         seen[lab] = seen.get(lab, 0) + 1
         if labels.count(lab) > 1:
             labels[i] = f"{lab} #{seen[lab]}"
-    names = [n for n in ROWS if any(n in r["rows"] for r in ordered)]
+    names = [n for n in ROWS if any(n in r.rows for r in ordered)]
     cells = []
     for n in names:
         row = []
         for r in ordered:
-            v = r["rows"].get(n, {}).get(metric)
+            v = r.rows[n].metric(metric) if n in r.rows else None
             row.append("-" if v is None else f"{100 * v:.2f}")
         cells.append(row)
     return labels, names, cells
 
 
+def write_tables(folder: str | Path, parts: Table) -> Path:
+    """``table.md``, ``table.csv`` and ``table.tex`` in ``folder`` (each written atomically); the Markdown's path.
+
+    Raises:
+        StateError: ``folder`` is a file or cannot be written.
+        InputError: a file cannot be written (a full disk).
+    """
+    folder = check_out_dir(folder, "table folder")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
+            atomic_write(folder / f"table.{suffix}", text + "\n")
+    except OSError as err:
+        raise fs_error(folder, err, "cannot write the tables") from err
+    return folder / "table.md"
+
+
+def tables_from_results(paths: Sequence[str | Path], metric: Metric = "map_darknet",
+                        out: str | Path | None = None) -> tuple[Table, Path | None]:
+    """Table III of the results files (or folders holding them); also written to ``out`` when given.
+
+    Returns:
+        The table, and the path of ``table.md`` when written.
+
+    Raises:
+        StateError: ``out`` is a file or cannot be written (checked before anything is read).
+        InputError: a results file is missing or malformed.
+    """
+    if out is not None:
+        check_out_dir(out, "table folder")
+    parts = table([read_results(p) for p in paths], metric)
+    return parts, write_tables(out, parts) if out is not None else None
+
+
 def to_markdown(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
     """Markdown table."""
     lines = ["| test subset | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    lines += [f"| {n} | " + " | ".join(c) + " |" for n, c in zip(names, cells)]
+    lines += [f"| {n} | " + " | ".join(c) + " |" for n, c in zip(names, cells, strict=True)]
     return "\n".join(lines)
 
 
@@ -77,7 +119,7 @@ def to_csv(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(["test subset", *labels])
-    w.writerows([n, *c] for n, c in zip(names, cells))
+    w.writerows([n, *c] for n, c in zip(names, cells, strict=True))
     return buf.getvalue()
 
 
@@ -88,7 +130,7 @@ def to_latex(labels: list[str], names: list[str], cells: list[list[str]]) -> str
 
     lines = [r"\begin{tabular}{l" + "c" * len(labels) + "}", r"\toprule",
              "Test subset & " + " & ".join(esc(lab) for lab in labels) + r" \\", r"\midrule"]
-    for n, row in zip(names, cells):
+    for n, row in zip(names, cells, strict=True):
         values = [float(v) for v in row if v != "-"]
         best = max(values) if values else None
         out = [rf"\textbf{{{v}}}" if v != "-" and float(v) == best else v for v in row]

@@ -6,10 +6,8 @@ import inspect
 import json
 import os
 import shutil
-import statistics
 import subprocess
 import sys
-import time
 import typing
 from pathlib import Path
 
@@ -18,6 +16,7 @@ import yaml
 
 import fusion_data
 from fusion_data.config import validate
+from fusion_data.errors import InputError
 from fusion_data.synth.config import SynthConfig, WorldOptions
 
 
@@ -57,25 +56,27 @@ def _tree(folder: Path) -> list[str]:
 # -- start-up ----------------------------------------------------------------------------------
 
 
-def test_help_is_fast(tmp_path):
-    run("--help", cwd=tmp_path)  # warm the file cache
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        proc = run("--help", cwd=tmp_path)
-        times.append(time.perf_counter() - t0)
-        assert proc.returncode == 0, proc.stderr
-        assert "synth" in proc.stdout
-    assert statistics.median(times) < 1.0, times
+HEAVY = ["numpy", "cv2", "torch", "rosbags", "pycolmap", "mcap"]
 
 
 def test_importing_the_cli_imports_no_heavy_module(tmp_path):
-    heavy = ["numpy", "cv2", "torch", "rosbags", "pycolmap", "mcap"]
-    code = f"import sys, fusion_cli.cli; print([m for m in {heavy!r} if m in sys.modules])"
+    code = f"import sys, fusion_cli.cli; print([m for m in {HEAVY!r} if m in sys.modules])"
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=ENV, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("args", [["--help"], ["synth", "--help"], ["bench", "--help"], ["--version"]])
+def test_help_imports_no_heavy_module(tmp_path, args):
+    """What keeps ``fusion --help`` fast (benchmarks/cli_startup.py times it): nothing heavy is imported."""
+    code = ("import sys\nfrom fusion_cli.cli import run\n"
+            f"status = run({args!r})\nprint([m for m in {HEAVY!r} if m in sys.modules], status, file=sys.stderr)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=ENV, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip() == "[] 0"
+    assert ("fusion 0.1.0" if args == ["--version"] else "Usage") in proc.stdout
 
 
 def test_version(tmp_path):
@@ -119,7 +120,8 @@ def test_existing_output_is_not_overwritten(tmp_path):
 
 def test_existing_sidecar_alone_also_blocks(tmp_path):
     (tmp_path / "flight.truth.json").write_text("{}", encoding="utf-8")
-    _one_error_line(run("synth", "--duration", "0.3", "flight.bag", cwd=tmp_path))
+    line = _one_error_line(run("synth", "--duration", "0.3", "flight.bag", cwd=tmp_path))
+    assert line.startswith("fusion: error: flight.truth.json: already exists"), line  # the file that exists
     assert _tree(tmp_path) == ["flight.truth.json"]
 
 
@@ -312,7 +314,8 @@ def test_failed_commit_leaves_no_sidecar(tmp_path, monkeypatch):
             raise OSError("rename failed on purpose")
         return real_replace(src, dst, *args, **kwargs)
 
-    monkeypatch.setattr(recorder.os, "replace", replace)
-    with pytest.raises(OSError, match="on purpose"):
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(InputError, match=r"x\.bag: cannot write the recording: rename failed on purpose") as info:
         recorder.synthesize(SynthConfig(duration_s=0.3), tmp_path / "x.bag")
+    assert isinstance(info.value.__cause__, OSError)
     assert _tree(tmp_path) == []

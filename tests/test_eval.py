@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 from fusion_eval.evaluate import EvalSettings, evaluate, row_summaries
-from fusion_eval.results import read_results
+from fusion_eval.results import EvalResults, read_results
 from fusion_eval.table import column_label, table, to_csv, to_latex, to_markdown
 from fusion_train.export import export
 
@@ -49,27 +49,27 @@ def test_each_row_pools_its_subsets() -> None:
     dets, truths, subsets = _hand_case()
     rows = row_summaries(dets, truths, subsets, 1)
     assert list(rows) == ["GL", "LL", "CD", "SUM", "GL-D+SUM"]
-    assert rows["GL"]["map_darknet"] == 1.0 and rows["LL"]["map_darknet"] == 1.0
+    assert rows["GL"].map_darknet == 1.0 and rows["LL"].map_darknet == 1.0
     # CD: FP (0.7) then TP (0.6): precision 1/2 at recall 1
-    assert rows["CD"]["map_darknet"] == pytest.approx(0.5)
+    assert rows["CD"].map_darknet == pytest.approx(0.5)
     # SUM pools: TP 0.9, TP 0.8, FP 0.7, TP 0.6 -> recall 1/3, 2/3 at precision 1, recall 1 at 3/4
-    assert rows["SUM"]["map_darknet"] == pytest.approx(2 / 3 + 1 / 3 * 3 / 4)
-    assert rows["SUM"]["map_darknet"] != pytest.approx(np.mean([1.0, 1.0, 0.5]))  # not the mean of the rows
+    assert rows["SUM"].map_darknet == pytest.approx(2 / 3 + 1 / 3 * 3 / 4)
+    assert rows["SUM"].map_darknet != pytest.approx(np.mean([1.0, 1.0, 0.5]))  # not the mean of the rows
     # GL-D adds only a false positive, ranked first: precisions 0, 1/2, 2/3, 2/4, 3/5 at recalls 0, 1/3, 2/3,
     # 2/3, 1; their envelope is 2/3, 2/3, 3/5 over the three recall steps
-    assert rows["GL-D+SUM"]["map_darknet"] == pytest.approx(1 / 3 * 2 / 3 + 1 / 3 * 2 / 3 + 1 / 3 * 3 / 5)
-    assert rows["GL-D+SUM"]["map_darknet"] < rows["SUM"]["map_darknet"]
-    assert rows["GL-D+SUM"]["subsets"] == ["GL", "LL", "CD", "GL-D"]
+    assert rows["GL-D+SUM"].map_darknet == pytest.approx(1 / 3 * 2 / 3 + 1 / 3 * 2 / 3 + 1 / 3 * 3 / 5)
+    assert rows["GL-D+SUM"].map_darknet < rows["SUM"].map_darknet
+    assert rows["GL-D+SUM"].subsets == ["GL", "LL", "CD", "GL-D"]
 
 
 def test_gl_d_false_positives_lower_only_the_last_row() -> None:
     dets, truths, subsets = _hand_case()
-    clean = [d if s != "GL-D" else np.zeros((0, 10)) for d, s in zip(dets, subsets)]
+    clean = [d if s != "GL-D" else np.zeros((0, 10)) for d, s in zip(dets, subsets, strict=True)]
     with_fp, without = row_summaries(dets, truths, subsets, 1), row_summaries(clean, truths, subsets, 1)
     for row in ("GL", "LL", "CD", "SUM"):
-        assert with_fp[row]["map_darknet"] == without[row]["map_darknet"]
-    assert without["GL-D+SUM"]["map_darknet"] == without["SUM"]["map_darknet"]
-    assert with_fp["GL-D+SUM"]["map_darknet"] < without["GL-D+SUM"]["map_darknet"]
+        assert with_fp[row].map_darknet == without[row].map_darknet
+    assert without["GL-D+SUM"].map_darknet == without["SUM"].map_darknet
+    assert with_fp["GL-D+SUM"].map_darknet < without["GL-D+SUM"].map_darknet
 
 
 def test_rows_of_the_subsets_present_only() -> None:
@@ -95,7 +95,7 @@ def exported(overfit_run: tuple[Path, float], tmp_path_factory: pytest.TempPathF
 def test_exported_models_score_as_their_checkpoint(exported: dict[str, Path], eight_samples: Path,
                                                    tmp_path: Path) -> None:
     settings = EvalSettings(split="train")
-    scores = {k: evaluate(p, eight_samples, settings, tmp_path / k)["rows"]["GL"]["map_darknet"]
+    scores = {k: evaluate(p, eight_samples, settings, tmp_path / k).rows["GL"].map_darknet
               for k, p in exported.items()}
     assert scores["checkpoint"] > 0.9
     for kind in ("onnx", "torchscript"):
@@ -108,9 +108,17 @@ def test_eval_files_and_coco_json_agree_with_pycocotools(exported: dict[str, Pat
     from pycocotools.cocoeval import COCOeval
 
     results = evaluate(exported["checkpoint"], eight_samples, EvalSettings(split="train"), tmp_path)
-    assert read_results(tmp_path)["rows"]["GL"]["map_darknet"] == results["rows"]["GL"]["map_darknet"]
-    assert results["model"]["modality"] == "fused" and results["dataset"]["method"] == "discretized"
-    assert results["counts"] == {"GL": 8}
+    assert read_results(tmp_path) == results  # the file reads back to the same records
+    assert results.model.modality == "fused" and results.dataset.method == "discretized"
+    assert results.counts == {"GL": 8}
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert list(doc) == ["format", "format_version", "model", "dataset", "thresholds", "counts", "rows", "seconds",
+                         "created"]
+    assert list(doc["rows"]["GL"]) == ["map_darknet", "map_voc11", "map_coco", "map75_coco", "map_coco_50_95",
+                                       "images", "ground_truth", "detections", "per_class", "subsets"]
+    assert doc["rows"]["GL"]["per_class"][0]["class"] == 0 and doc["thresholds"]["max_det"] == 300
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["detections.coco.json", "examples", "ground_truth.coco.json",
+                                                          "pr", "results.json"]  # nothing staged is left
     assert {p.name for p in (tmp_path / "pr").iterdir()} == {"GL.png"}
     assert len(list((tmp_path / "examples").glob("GL_*.png"))) >= 2
     with contextlib.redirect_stdout(io.StringIO()):
@@ -120,19 +128,19 @@ def test_eval_files_and_coco_json_agree_with_pycocotools(exported: dict[str, Pat
         e.evaluate()
         e.accumulate()
         e.summarize()
-    assert e.stats[1] == pytest.approx(results["rows"]["GL"]["map_coco"], abs=1e-9)
-    assert e.stats[0] == pytest.approx(results["rows"]["GL"]["map_coco_50_95"], abs=1e-9)
+    assert e.stats[1] == pytest.approx(results.rows["GL"].map_coco, abs=1e-9)
+    assert e.stats[0] == pytest.approx(results.rows["GL"].map_coco_50_95, abs=1e-9)
     dets = json.loads((tmp_path / "detections.coco.json").read_text())
     assert all(len(d["sigmas"]) == 4 for d in dets)
 
 
-def _fake_results(base: dict, modality: str, method: str, gamma: float, ap: float) -> dict:
-    r = json.loads(json.dumps(base))
+def _fake_results(base: EvalResults, modality: str, method: str, gamma: float, ap: float) -> EvalResults:
+    r = base.to_json()
     r["model"]["modality"] = modality
     r["dataset"]["method"], r["dataset"]["gamma"] = method, gamma
     for row in r["rows"].values():
         row["map_darknet"] = ap
-    return r
+    return EvalResults.from_json(r, "fake")
 
 
 def test_table_iii_columns_and_formats(exported: dict[str, Path], eight_samples: Path, tmp_path: Path) -> None:
@@ -156,7 +164,8 @@ def test_cli_eval_of_several_models_prints_table_iii(exported: dict[str, Path], 
                        capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     assert "Table III" in r.stdout and (tmp_path / "table.tex").is_file()
-    t = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "table", str(tmp_path / "last.pt"), str(tmp_path / "m.onnx")],
+    t = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "table", str(tmp_path / "last.pt"),
+                        str(tmp_path / "m.onnx")],
                        capture_output=True, text=True, check=False)
     assert t.returncode == 0, t.stderr
     assert "| GL |" in t.stdout

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +27,7 @@ from fusion_train.loss import GaussianYoloLoss
 from fusion_train.model import build_model, count_flops, count_parameters
 from fusion_train.predict import autocast
 
+from fusion_data.bench import BenchReport
 from fusion_data.dataset.reader import Dataset
 
 PAPER_XAVIER_NX_MS = 322.58
@@ -166,12 +167,13 @@ def loader_throughput(dataset: str | Path, imgsz: tuple[int, int], batch: int, w
     loader = torch.utils.data.DataLoader(data, batch_size=batch, sampler=sampler, num_workers=workers,
                                          collate_fn=collate, persistent_workers=workers > 0,
                                          prefetch_factor=4 if workers > 0 else None)
-    seen, t0, epoch = 0, None, 0
+    seen, t0, epoch = 0, 0.0, 0
+    started = False
     while seen < batches * batch:
         sampler.set_epoch(epoch)
         for images, _, _ in loader:
-            if t0 is None:
-                t0 = time.perf_counter()
+            if not started:
+                t0, started = time.perf_counter(), True
                 continue
             seen += len(images)
             if seen >= batches * batch:
@@ -204,3 +206,66 @@ def format_throughput_table(rows: list[ThroughputRow]) -> str:
     if ratios:
         lines += ["", *ratios]
     return "\n".join(lines)
+
+
+def _model_config(name: str) -> ModelConfig:
+    """A model preset by name, or a model YAML file."""
+    from fusion_data.config import load_model, resolve_preset
+
+    return load_model(ModelConfig, resolve_preset("model", name))
+
+
+def latency_report(model: str = "full", imgsz: tuple[int, int] = (512, 512),
+                   modalities: Sequence[str] = ("fused", "rgb", "xyz"), repeats: int = 5, threads: int = 2,
+                   device: str = "cpu", onnx: bool = True) -> BenchReport:
+    """``fusion bench model``: :func:`model_latency` (and :func:`onnx_latency` per modality) with ``threads``
+    torch threads, next to the paper's time on a Xavier NX."""
+    from fusion_train.trainer import resolve_device
+
+    torch.set_num_threads(threads)
+    cfg = _model_config(model)
+    rows = model_latency(cfg, imgsz, tuple(modalities), repeats=repeats, device=resolve_device(device))
+    if onnx:
+        rows += [onnx_latency(cfg, imgsz, m, repeats=repeats, threads=threads) for m in modalities]
+    return BenchReport({"threads": threads, "repeats": repeats, "device": device}, rows, [
+        f"batch-1 forward, {cfg.name} model, {device}, {threads} threads; median of {repeats} after 3 warm-ups",
+        format_latency_table(rows)])
+
+
+def synthetic_dataset(folder: Path, say: Callable[[str], None] | None = None) -> Path:
+    """A dataset of one synthetic 4 s GL flight (k = 10) in ``folder/ds``, for the loader's rate."""
+    from fusion_data.dataset.benchmark import synth_recordings
+    from fusion_data.dataset.build import build_dataset
+    from fusion_data.dataset.config import BuildConfig
+    from fusion_data.dataset.manifest import Entry
+    from fusion_data.rig import load_rig
+
+    if say is not None:
+        say("writing a synthetic 4 s recording and its dataset for the loader ...")
+    rec = synth_recordings(folder, 1, 4.0)[0]
+    build_dataset([Entry([rec], "GL", "train", name="flight")], load_rig("bit-mid40-zed2"), BuildConfig(k=10),
+                  folder / "ds")
+    return folder / "ds"
+
+
+def throughput_report(dataset: Path | None = None, models: Sequence[str] = ("nano", "full"),
+                      imgsz: tuple[int, int] = (512, 512), batch: int = 4, steps: int = 3,
+                      workers: Sequence[int] = (0, 1), threads: int = 2, device: str = "cpu", amp: bool = False,
+                      say: Callable[[str], None] | None = None) -> BenchReport:
+    """``fusion bench train``: training images/s per model on random inputs, and the loader's images/s on
+    ``dataset`` (default: :func:`synthetic_dataset` in a temporary folder) per worker count and from memory."""
+    import tempfile
+
+    from fusion_train.trainer import resolve_device
+
+    torch.set_num_threads(threads)
+    dev = resolve_device(device)
+    rows = [train_throughput(_model_config(m), imgsz, batch, steps, device=dev, amp=amp) for m in models]
+    with tempfile.TemporaryDirectory() as tmp:
+        data = dataset if dataset is not None else synthetic_dataset(Path(tmp), say)
+        rows += [loader_throughput(data, imgsz, batch, w) for w in workers]
+        rows.append(loader_throughput(data, imgsz, batch, 0, cached=True))
+    return BenchReport({"threads": threads, "steps": steps, "device": device, "amp": amp}, rows, [
+        f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
+        f"median of {steps}; loader: augmented training batches from {data.name}",
+        format_throughput_table(rows)])

@@ -11,16 +11,19 @@ from __future__ import annotations
 
 import statistics
 import struct
+import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from fusion_data.bench import BenchReport
 from fusion_data.errors import InputError
 from fusion_data.ingest.decode import decode_cloud
 from fusion_data.ingest.recording import Recording
-
 
 #: The baseline views Livox points in place; PointCloud2 layouts vary too much for a minimal view.
 LIVOX_TYPES = ("livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg")
@@ -76,7 +79,7 @@ def _rosbags_deserialise(path: Path, topic: str) -> tuple[int, int]:
     with Reader(path) as r:
         conns = [c for c in r.connections if c.topic == topic]
         for c, _, raw in r.messages(conns):
-            msg = store.deserialize_ros1(raw, c.msgtype)
+            msg: Any = store.deserialize_ros1(raw, c.msgtype)  # a generated Livox CustomMsg class
             xyz = np.array([[p.x, p.y, p.z] for p in msg.points], np.float32)
             scans += 1
             points += len(xyz)
@@ -118,3 +121,22 @@ def format_read_table(rows: list[ReadRow]) -> str:
         lines.append(f"| {r.name} | {r.scans} | {r.points} | {r.seconds:.3f} | {r.scans_per_s:.0f} "
                      f"| {r.points / r.seconds / 1e6:.2f} M | {100 * r.scans_per_s / base:.0f} % |")
     return "\n".join(lines)
+
+
+def read_report(recording: Path | None = None, topic: str = "/livox/lidar", duration: float = 10.0,
+                repeats: int = 5, say: Callable[[str], None] | None = None) -> BenchReport:
+    """``fusion bench ingest``: :func:`run_read_bench` on ``recording``, or on a synthetic recording of
+    ``duration`` seconds written to a temporary folder (``say`` tells when it is being written)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        if recording is None:
+            from fusion_data.synth.config import SynthConfig
+            from fusion_data.synth.recorder import synthesize
+
+            if say is not None:
+                say(f"writing a {duration:g} s synthetic recording ...")
+            recording = synthesize(SynthConfig(duration_s=duration), Path(tmp) / "bench.bag").path
+        rows = run_read_bench(recording, topic, repeats=repeats)
+    return BenchReport({"topic": topic, "repeats": repeats}, rows, [
+        f"every scan of {topic}, points as float32 xyz; median of {repeats} reads (rosbags deserialise: 1), "
+        "page cache warm",
+        format_read_table(rows)])

@@ -16,22 +16,34 @@ written with numpy alone.
 
 from __future__ import annotations
 
+import os
+import platform
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from typing import TypeVar
 
 import numpy as np
 
+from fusion_data.bench import BenchReport
 from fusion_data.preprocess.accumulate import Scan, accumulate, select_scans
 from fusion_data.preprocess.camera import CameraModel
 from fusion_data.preprocess.pipeline import FramePreprocessor
 from fusion_data.preprocess.trajectory import PoseTrajectory
-from fusion_data.preprocess.upsample import UpsampleParams, point_weights, upsample
+from fusion_data.preprocess.upsample import Method, UpsampleParams, point_weights, upsample
 from fusion_data.rig import Rig, load_rig
 
 #: The paper's Table I (Jetson Xavier NX, k = 40, l = 5), pc_pre in ms.
 PAPER_MS = {"original": 647.42, "reordered": 83.35, "discretized 0.1": 65.98}
-CASES = (("original", 0.1), ("reordered", 0.1), ("discretized", 0.1), ("discretized", 0.2), ("discretized", 1.0))
+T = TypeVar("T")
+#: An up-sampled XYZ image and its valid mask.
+Image = tuple[np.ndarray, np.ndarray]
+#: A pixel box x0, y0, x1, y1 (x1, y1 exclusive).
+Box4 = tuple[int, int, int, int]
+CASES: tuple[tuple[Method, float], ...] = (("original", 0.1), ("reordered", 0.1), ("discretized", 0.1),
+                                           ("discretized", 0.2), ("discretized", 1.0))
 
 
 @dataclass
@@ -65,19 +77,19 @@ def synthetic_input(k: int = 40, seed: int = 0, rig: Rig | None = None) -> tuple
     lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg, rig.lidar.points_per_second,
                   np.random.default_rng(seed))
     period = 1.0 / rig.lidar.scan_rate_hz
-    n = int(round(rig.lidar.points_per_second * period))
+    n = round(rig.lidar.points_per_second * period)
     t0 = 1.0
     scans = []
     for j in range(k):
         pts = lidar.measure(t0 + j * period, n)
-        scans.append(Scan(pts.xyz, int(round((t0 + j * period) * 1e9)), pts.offset_ns.astype(np.int64)))
+        scans.append(Scan(pts.xyz, round((t0 + j * period) * 1e9), pts.offset_ns.astype(np.int64)))
     t_pose = np.arange(0.0, t0 + k * period + 0.2, 0.01)
     trajectory = PoseTrajectory((t_pose * 1e9).round().astype(np.int64), world.detector.matrix(t_pose))
     t_frame = scans[-1].stamp_ns + int(period * 1e9 / 2)
     return scans, trajectory, t_frame, rig
 
 
-def _time(fn, repeats: int) -> tuple[float, float, object]:
+def _time(fn: Callable[[], T], repeats: int) -> tuple[float, float, T]:
     """Median and inter-quartile range (ms) of ``repeats`` calls, after one warm-up call."""
     result = fn()
     times = []
@@ -89,7 +101,8 @@ def _time(fn, repeats: int) -> tuple[float, float, object]:
     return statistics.median(times), q3 - q1, result
 
 
-def _prepare(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: UpsampleParams):
+def _prepare(uv: np.ndarray, xyz: np.ndarray, width: int, height: int,
+             p: UpsampleParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, Box4]:
     """The numpy baselines' common start: points in the image, weights, window centres, pixel box."""
     inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5)
     uv, xyz = uv[inside], xyz[inside]
@@ -97,22 +110,23 @@ def _prepare(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: Upsamp
     col = np.floor(uv[:, 0] + 0.5).astype(np.int64)
     row = np.floor(uv[:, 1] + 0.5).astype(np.int64)
     h = p.kernel // 2
-    box = (max(col.min() - h, 0), max(row.min() - h, 0), min(col.max() + h + 1, width), min(row.max() + h + 1, height))
+    box = (max(int(col.min()) - h, 0), max(int(row.min()) - h, 0), min(int(col.max()) + h + 1, width),
+           min(int(row.max()) + h + 1, height))
     return uv, a, b, col, row, box
 
 
-def _finish(acc: np.ndarray, box: tuple[int, int, int, int], width: int, height: int):
+def _finish(acc: np.ndarray, box: Box4, width: int, height: int) -> Image:
     x0, y0, x1, y1 = box
     out = np.zeros((height, width, 3), np.float32)
     valid = np.zeros((height, width), bool)
     ok = acc[..., 3] > 0
-    sub = np.zeros(acc.shape[:2] + (3,))
+    sub = np.zeros((*acc.shape[:2], 3))
     sub[ok] = acc[ok, :3] / acc[ok, 3:]
     out[y0:y1, x0:x1], valid[y0:y1, x0:x1] = sub, ok
     return out, valid
 
 
-def numpy_original(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: UpsampleParams):
+def numpy_original(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: UpsampleParams) -> Image:
     """The authors' pixel-centric gather in numpy, vectorised per row band (a baseline for the table)."""
     uv, a, b, col, row, box = _prepare(uv, xyz, width, height, p)
     x0, y0, x1, y1 = box
@@ -132,7 +146,7 @@ def numpy_original(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: 
     return _finish(acc, box, width, height)
 
 
-def numpy_reordered(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: UpsampleParams):
+def numpy_reordered(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, p: UpsampleParams) -> Image:
     """The point-centric scatter in numpy with ``np.bincount`` (a baseline for the table)."""
     uv, a, b, col, row, box = _prepare(uv, xyz, width, height, p)
     x0, y0, x1, y1 = box
@@ -165,15 +179,19 @@ def run_table1(repeats: int = 20, k: int = 40, kernel: int = 5, seed: int = 0) -
         return camera.project(cloud.points, T_cam_lidar).uv, cloud.points
 
     uv, xyz = front()
-    cases = [(f"discretized {g:g}" if m == "discretized" else m, m, g, upsample) for m, g in CASES]
+    def whole(fn: Callable[..., Image], params: UpsampleParams) -> Image:
+        return fn(*front(), W, H, params)
+
+    cases: list[tuple[str, Method, float, Callable[..., Image]]] = [
+        (f"discretized {g:g}" if m == "discretized" else m, m, g, upsample) for m, g in CASES]
     cases += [("original (numpy, row bands)", "original", 0.1, numpy_original),
               ("reordered (numpy, bincount)", "reordered", 0.1, numpy_reordered)]
     rows, reference = [], None
     for name, method, gamma, fn in cases:
         params = UpsampleParams(method=method, kernel=kernel, gamma=gamma)
         runs = repeats if fn is upsample else max(3, repeats // 5)  # the numpy baselines are slow
-        up_ms, up_iqr, (img, valid) = _time(lambda f=fn, p=params: f(uv, xyz, W, H, p), runs)
-        pc_ms, pc_iqr, _ = _time(lambda f=fn, p=params: f(*front(), W, H, p), runs)
+        up_ms, up_iqr, (img, valid) = _time(partial(fn, uv, xyz, W, H, params), runs)
+        pc_ms, pc_iqr, _ = _time(partial(whole, fn, params), runs)
         if reference is None:
             reference = (img, valid, pc_ms)
         ref_img, ref_valid, ref_ms = reference
@@ -220,3 +238,24 @@ def format_table(rows: list[Row]) -> str:
             f"| {'yes' if r.same_mask else 'no'} | {paper} |"
         )
     return "\n".join(lines)
+
+
+def table1_report(repeats: int = 20, k: int = 40, kernel: int = 5, seed: int = 0) -> BenchReport:
+    """``fusion bench preprocess``: Table I on this machine, with the peak memory of one pc_pre.
+
+    OpenCV is held to one thread here; numpy's BLAS and numba need
+    :func:`fusion_data.bench.single_thread` before they are imported.
+    """
+    import cv2
+
+    cv2.setNumThreads(1)
+    rows = run_table1(repeats=repeats, k=k, kernel=kernel, seed=seed)
+    peak = peak_memory_mb(k, seed)
+    meta = {"k": k, "kernel": kernel, "repeats": repeats, "seed": seed,
+            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(), "threads": 1,
+            "peak_memory_mb": peak}
+    return BenchReport(meta, rows, [
+        f"pc_pre, k = {k} scans, l = {kernel}, 672x376, synthetic Mid-40 frame; {repeats} runs per method, "
+        "median (IQR), one thread",
+        format_table(rows),
+        f"peak memory of one pc_pre (discretized 0.1): {peak:.1f} MB"])

@@ -22,7 +22,6 @@ byte-identical message payloads on every run.
 from __future__ import annotations
 
 import heapq
-import os
 import shutil
 import time
 from collections import deque
@@ -33,8 +32,10 @@ import cv2
 import numpy as np
 
 from fusion_data.errors import InputError, StateError
+from fusion_data.files import check_out_dir, fs_error, os_error_cause
 from fusion_data.preprocess.geometry import invert, rot_to_quat
 from fusion_data.rig import Rig, load_rig
+from fusion_data.staging import replace_path, staging_path
 from fusion_data.synth.camera import CameraSim
 from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.encode import CUSTOM_POINT_ROS1, LIVOX_PC2_DTYPE, MessageEncoder
@@ -121,48 +122,50 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
         rig: the rig (loaded from ``cfg.rig`` when not given).
 
     Raises:
-        StateError: ``out`` exists and ``overwrite`` is false.
-        InputError: ``out``'s folder cannot be written.
+        StateError: ``out`` or its sidecar exists and ``overwrite`` is false, or ``out``'s folder is a file
+            or cannot be written (checked before any work).
+        InputError: the recording cannot be written (a full disk): nothing is left of it, and what was at
+            ``out`` before is kept.
     """
     wall0 = time.perf_counter()
     rig = rig or load_rig(cfg.rig)
     out = Path(out)
     truth_file = truth_path(out)
-    if (out.exists() or truth_file.exists()) and not overwrite:
-        raise StateError(f"{out}: already exists (use --overwrite to replace it)")
+    _check_target(out, truth_file, overwrite)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
+        staging = staging_path(out)
+        if staging.exists():
+            shutil.rmtree(staging)
+        staging.mkdir()
     except OSError as err:
-        raise InputError(f"{out.parent}: cannot create output folder: {err.strerror}") from None
-    staging = out.parent / f".{out.name}.partial"
-    if staging.exists():
-        shutil.rmtree(staging)
-    staging.mkdir()
+        raise fs_error(out.parent, err, "cannot create the recording's folder") from err
     try:
         recorder = _Recorder(cfg, rig, staging / out.name, out)
         summary = recorder.run(staging / truth_file.name, progress, out.name)
         # the recording first, its sidecar last: a sidecar never exists without its recording
-        _commit(staging / out.name, out)
-        _commit(staging / truth_file.name, truth_file)
+        replace_path(staging / out.name, out)
+        replace_path(staging / truth_file.name, truth_file)
         summary.path, summary.truth = out, truth_file
         summary.bytes = _recording_size(out)
+    except OSError as err:
+        raise InputError(f"{out}: cannot write the recording: {os_error_cause(err)}") from err
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     summary.wall_s = time.perf_counter() - wall0
     return summary
 
 
-def _commit(src: Path, dst: Path) -> None:
-    """Move a finished file or folder into place, replacing what was there only once it is ready."""
-    if not dst.exists() or (src.is_file() and dst.is_file()):
-        os.replace(src, dst)  # atomic, also over an existing file
+def _check_target(out: Path, truth_file: Path, overwrite: bool) -> None:
+    """Refuse an existing recording or sidecar (naming the one that exists), or a folder that cannot take it."""
+    check_out_dir(out.parent, "recording's folder")
+    if overwrite:
         return
-    old = dst.with_name(f".{dst.name}.old")
-    if old.exists():
-        shutil.rmtree(old) if old.is_dir() else old.unlink()
-    os.replace(dst, old)
-    os.replace(src, dst)
-    shutil.rmtree(old) if old.is_dir() else old.unlink()
+    if out.exists():
+        raise StateError(f"{out}: already exists (use --overwrite to replace it)")
+    if truth_file.exists():
+        raise StateError(f"{truth_file}: already exists, the ground truth of another {out.name} "
+                         "(use --overwrite to replace both)")
 
 
 class _Recorder:
@@ -183,7 +186,7 @@ class _Recorder:
         self.writer = open_writer(cfg.format, path, cfg.compression)
         self.heap: list[tuple[int, int, object, bytes]] = []
         self.order = 0
-        self.points_per_scan = int(round(rig.lidar.points_per_second / rig.lidar.scan_rate_hz))
+        self.points_per_scan = round(rig.lidar.points_per_second / rig.lidar.scan_rate_hz)
         # which UAV each shape belongs to (-1: the world), to count LiDAR returns per UAV
         self.body_names = list(self.world.bodies)
         self.body_of_shape = np.full(len(scene.owner), -1)
@@ -225,8 +228,9 @@ class _Recorder:
             "pose": _Stream(w.add_topic(tp.pose, "geometry_msgs/msg/PoseStamped"), pose_times, (0.001, 0.004),
                             r_time),
         }
-        self.info = w.add_topic(tp.camera_info, "sensor_msgs/msg/CameraInfo") if tp.camera_info else None
-        if self.info is not None:
+        self.info = None
+        if tp.camera_info:
+            self.info = w.add_topic(tp.camera_info, "sensor_msgs/msg/CameraInfo")
             self.topics["camera_info"] = tp.camera_info
         if tp.velocity:  # mavros publishes the body velocity on the pose's clock
             self.streams["velocity"] = _Stream(w.add_topic(tp.velocity, "geometry_msgs/msg/TwistStamped"),
@@ -247,7 +251,7 @@ class _Recorder:
     # -- the write heap -----------------------------------------------------------------
     def stamp(self, t: float) -> int:
         """Recording time (s) -> clock (ns)."""
-        return self.cfg.start_time_ns + int(round(t * NS))
+        return self.cfg.start_time_ns + int(round(t * NS))  # noqa: RUF046 - numpy 1.x rounds its scalars to floats
 
     def push(self, log_ns: int, handle: object, data: bytes) -> None:
         heapq.heappush(self.heap, (log_ns, self.order, handle, data))
@@ -369,7 +373,7 @@ class _Recorder:
             while self.recent_hits and self.recent_hits[0][0] < t - 0.1:
                 self.recent_hits.popleft()
             hits = sum((c for tt, c in self.recent_hits if tt <= t), np.zeros(len(self.body_names), np.int64))
-            self.truth.add_frame(s.count, ts, t, render, dict(zip(self.body_names, hits.tolist())))
+            self.truth.add_frame(s.count, ts, t, render, dict(zip(self.body_names, hits.tolist(), strict=True)))
             s.count += 1
 
     def run(self, truth_file: Path, progress: bool, label: str) -> SynthSummary:
