@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion_data.errors import InputError
+from fusion_data.files import fs_error, os_error_cause
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,15 @@ def read_label_dir(folder: Path, ids: list[str], width: int, height: int, n_clas
         if not f.is_file():
             problems.append(f"{f}: missing (every sample needs a label file; an empty file is a negative)")
             continue
-        boxes, bad = parse_yolo(f.read_text(encoding="utf-8"), width, height, n_classes, str(f))
+        try:
+            text = f.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            problems.append(f"{f}: not a text file (YOLO lines 'class cx cy w h')")
+            continue
+        except OSError as err:
+            problems.append(f"{f}: cannot read: {os_error_cause(err)}")
+            continue
+        boxes, bad = parse_yolo(text, width, height, n_classes, str(f))
         problems += bad
         out[sid] = boxes
     if problems:
@@ -118,10 +127,12 @@ def read_coco(path: Path, ids: list[str] | None, width: int, height: int,
     """
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such COCO file") from None
-    except json.JSONDecodeError as err:
-        raise InputError(f"{path}: not valid JSON: {err}") from None
+    except FileNotFoundError as err:
+        raise InputError(f"{path}: no such COCO file") from err
+    except OSError as err:
+        raise fs_error(path, err, "cannot read the COCO file") from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: not valid JSON: {err}") from err
     if not isinstance(doc, dict) or not all(isinstance(doc.get(k, []), list)
                                             for k in ("images", "categories", "annotations")):
         raise InputError(f"{path}: not a COCO file (expected an object with lists 'images', 'categories', "
@@ -129,7 +140,7 @@ def read_coco(path: Path, ids: list[str] | None, width: int, height: int,
     try:
         return _coco_boxes(path, doc, ids, width, height, classes)
     except (KeyError, TypeError, ValueError, AttributeError) as err:
-        raise InputError(f"{path}: malformed COCO entry ({type(err).__name__}: {err})") from None
+        raise InputError(f"{path}: malformed COCO entry ({type(err).__name__}: {err})") from err
 
 
 def _coco_boxes(path: Path, doc: dict, ids: list[str] | None, width: int, height: int,
@@ -151,9 +162,10 @@ def _coco_boxes(path: Path, doc: dict, ids: list[str] | None, width: int, height
         if sid not in out:
             problems.append(f"{path}: no image entry for sample {sid}")
     for ann in doc.get("annotations", []):
-        sid = images.get(ann.get("image_id"))
-        if sid not in out:
+        image = images.get(ann.get("image_id"))
+        if image is None or image not in out:
             continue
+        sid = image
         cid = ann.get("category_id")
         if cid not in cat:
             what = (f"category {foreign[cid]!r} is not one of the dataset classes {classes}" if cid in foreign

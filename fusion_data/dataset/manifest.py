@@ -18,8 +18,10 @@ from pathlib import Path
 
 import yaml
 
-from fusion_data.dataset.format import SPLITS, SUBSETS
+from fusion_data.dataset.format import SPLITS
 from fusion_data.errors import ConfigError, InputError
+from fusion_data.files import fs_error
+from fusion_data.subsets import SUBSETS
 
 
 @dataclass
@@ -73,18 +75,29 @@ def read_manifest(path: Path) -> list[Entry]:
     if not path.is_file():
         raise InputError(f"{path}: no such manifest")
     base = path.parent
-    if path.suffix.lower() == ".csv":
-        with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
-    else:
-        try:
-            doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: invalid YAML: {err}") from None
-        rows = doc.get("recordings") if isinstance(doc, dict) else doc
-        if not isinstance(rows, list):
-            raise ConfigError(f"{path}: expected a list of recordings (or 'recordings:' holding one)")
+    try:
+        rows = _csv_rows(path) if path.suffix.lower() == ".csv" else _yaml_rows(path)
+    except OSError as err:
+        raise fs_error(path, err, "cannot read the manifest") from err
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a text file ({err})") from err
     return [_entry(r, base, str(path), i) for i, r in enumerate(rows)]
+
+
+def _csv_rows(path: Path) -> list:
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def _yaml_rows(path: Path) -> list:
+    try:
+        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: invalid YAML: {err}") from err
+    rows = doc.get("recordings") if isinstance(doc, dict) else doc
+    if not isinstance(rows, list):
+        raise ConfigError(f"{path}: expected a list of recordings (or 'recordings:' holding one)")
+    return rows
 
 
 def assign_splits(entries: list[Entry], ratios: tuple[float, float, float], seed: int) -> None:

@@ -34,11 +34,12 @@ from fusion_data.synth.camera import (
     CameraSim,
     Grid,
     Render,
+    Trace,
     pixel_rays,
     project,
     shape_surface_points,
 )
-from fusion_data.synth.shapes import INTERSECT
+from fusion_data.synth.shapes import INTERSECT, Shape
 
 #: the sidecar's names, importable from here too (the recorder and older scripts take them from this module)
 __all__ = ["BOX_CONVENTION", "CLASSES", "TRUTH_FORMAT", "TRUTH_VERSION", "TruthRecorder", "load_truth",
@@ -50,6 +51,13 @@ CLASSES = ("target", "distractor")
 
 def _round(values: np.ndarray, digits: int = 3) -> list[float]:
     return [round(float(v), digits) for v in values]
+
+
+def _silhouette(trace: Trace) -> np.ndarray:
+    """The samples of a UAV's window that see it when nothing is in the way (every UAV window has them)."""
+    if trace.silhouette is None:
+        raise ValueError("a UAV window traced without its silhouette")
+    return trace.silhouette
 
 
 class TruthRecorder:
@@ -73,66 +81,87 @@ class TruthRecorder:
         """
         T_wc = self.camera.camera_pose(t)
         T_cw = np.linalg.inv(T_wc)
-        w, h = self.camera.W, self.camera.H
         objects = []
         for name, shapes_range in self.scene.body_range.items():
-            R_b, p_b = self.scene.body_pose(name, np.array([t]))
-            centre_cam = T_cw[:3, :3] @ p_b[0] + T_cw[:3, 3]
-            if centre_cam[2] <= 0.1:
-                continue  # behind the camera
-            shapes = [self.scene.shapes[k] for k in shapes_range]
-            pts_body = np.concatenate([shape_surface_points(s) for s in shapes])
-            pts_cam = (pts_body @ R_b[0].T + p_b[0]) @ T_cw[:3, :3].T + T_cw[:3, 3]
-            if pts_cam[:, 2].min() <= 0.05:
-                continue
-            uv = project(self.camera.cam, pts_cam)
-            box_full = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
-            box = None
-            n_visible = 0.0
-            trace = render.fine.get(name)
-            g = trace.grid if trace is not None else None
-            n_full: float | None = None
-            if g is not None and box_full[0] > g.x0 - 0.5 and box_full[1] > g.y0 - 0.5 and \
-                    box_full[2] < g.x0 + g.w - 0.5 and box_full[3] < g.y0 + g.h - 0.5:
-                n_full = trace.silhouette.sum() / g.scale**2  # the whole UAV lies in the traced window
-            elif trace is not None:  # cut by the image border: count the silhouette outside it too
-                grid = self._grid_around(box_full)
-                if grid is not None:
-                    n_full = self._coverage(t, T_wc, name, grid).sum() / grid.scale**2
-            if trace is not None:
-                seen = np.isin(trace.index, np.array(list(shapes_range)))
-                n_visible = float(seen.sum()) / g.scale**2
-                hidden = trace.silhouette & ~seen
-                if n_visible and not hidden.any():
-                    box = np.clip(box_full, -0.5, [w - 0.5, h - 0.5, w - 0.5, h - 0.5])
-                elif n_visible:
-                    u, v = trace.grid.points()
-                    half = 0.5 / g.scale
-                    box = np.array([u[seen].min() - half, v[seen].min() - half,
-                                    u[seen].max() + half, v[seen].max() + half])
-            if trace is None:
-                fraction: float | None = 0.0  # not in the image
-            elif n_full is None:
-                fraction = None  # too close to the camera to measure
-            else:
-                fraction = round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0
-            c_lidar = self.T_lidar_cam[:3, :3] @ centre_cam + self.T_lidar_cam[:3, 3]
-            angle = float(np.degrees(np.arccos(np.clip(c_lidar[0] / np.linalg.norm(c_lidar), -1, 1))))
-            objects.append({
-                "class": name,
-                "class_id": CLASSES.index(name),
-                "visible": box is not None,
-                "box": _round(box) if box is not None else None,
-                "box_full": _round(box_full),
-                "visible_pixels": round(n_visible, 3),
-                "visible_fraction": fraction,
-                "in_lidar_fov": angle <= self.half_fov,
-                "lidar_angle_deg": round(angle, 3),
-                "lidar_points": int(lidar_points.get(name, 0)),
-                "distance_m": round(float(np.linalg.norm(centre_cam)), 4),
-                "position_cam": _round(centre_cam, 4),
-            })
+            obj = self._object(name, shapes_range, t, T_wc, T_cw, render.fine.get(name), lidar_points.get(name, 0))
+            if obj is not None:
+                objects.append(obj)
         self.frames.append({"index": index, "stamp_ns": int(stamp_ns), "objects": objects})
+
+    def _object(self, name: str, shapes_range: range, t: float, T_wc: np.ndarray, T_cw: np.ndarray,
+                trace: Trace | None, lidar_points: int) -> dict[str, Any] | None:
+        """The truth of one UAV in a frame (``trace``: its supersampled window, None when out of the image);
+        None when it is behind the camera."""
+        R_b, p_b = self.scene.body_pose(name, np.array([t]))
+        centre_cam = T_cw[:3, :3] @ p_b[0] + T_cw[:3, 3]
+        if centre_cam[2] <= 0.1:
+            return None  # behind the camera
+        pts_body = np.concatenate([shape_surface_points(s) for s in self._shapes(shapes_range)])
+        pts_cam = (pts_body @ R_b[0].T + p_b[0]) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        if pts_cam[:, 2].min() <= 0.05:
+            return None
+        uv = project(self.camera.cam, pts_cam)
+        box_full = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+        n_full = self._full_pixels(t, T_wc, name, box_full, trace)
+        box, n_visible = self._visible(box_full, trace, shapes_range)
+        if trace is None:
+            fraction: float | None = 0.0  # not in the image
+        elif n_full is None:
+            fraction = None  # too close to the camera to measure
+        else:
+            fraction = round(min(n_visible / n_full, 1.0), 4) if n_full else 0.0
+        c_lidar = self.T_lidar_cam[:3, :3] @ centre_cam + self.T_lidar_cam[:3, 3]
+        angle = float(np.degrees(np.arccos(np.clip(c_lidar[0] / np.linalg.norm(c_lidar), -1, 1))))
+        return {
+            "class": name,
+            "class_id": CLASSES.index(name),
+            "visible": box is not None,
+            "box": _round(box) if box is not None else None,
+            "box_full": _round(box_full),
+            "visible_pixels": round(n_visible, 3),
+            "visible_fraction": fraction,
+            "in_lidar_fov": angle <= self.half_fov,
+            "lidar_angle_deg": round(angle, 3),
+            "lidar_points": int(lidar_points),
+            "distance_m": round(float(np.linalg.norm(centre_cam)), 4),
+            "position_cam": _round(centre_cam, 4),
+        }
+
+    def _shapes(self, shapes_range: range) -> list[Shape]:
+        """The shapes of a UAV body (index 0, the ground, is never one)."""
+        return [s for s in (self.scene.shapes[k] for k in shapes_range) if s is not None]
+
+    def _full_pixels(self, t: float, T_wc: np.ndarray, name: str, box_full: np.ndarray,
+                     trace: Trace | None) -> float | None:
+        """The pixels the whole UAV would cover with nothing in the way (None: not measurable)."""
+        if trace is None:
+            return None
+        g = trace.grid
+        if box_full[0] > g.x0 - 0.5 and box_full[1] > g.y0 - 0.5 and \
+                box_full[2] < g.x0 + g.w - 0.5 and box_full[3] < g.y0 + g.h - 0.5:
+            return float(_silhouette(trace).sum() / g.scale**2)  # the whole UAV lies in the traced window
+        grid = self._grid_around(box_full)  # cut by the image border: count the silhouette outside it too
+        if grid is None:
+            return None
+        return float(self._coverage(t, T_wc, name, grid).sum() / grid.scale**2)
+
+    def _visible(self, box_full: np.ndarray, trace: Trace | None,
+                 shapes_range: range) -> tuple[np.ndarray | None, float]:
+        """The box of the visible UAV (None when hidden or out of the image) and its visible pixels."""
+        if trace is None:
+            return None, 0.0
+        g = trace.grid
+        seen = np.isin(trace.index, np.array(list(shapes_range)))
+        n_visible = float(seen.sum()) / g.scale**2
+        if not n_visible:
+            return None, n_visible
+        w, h = self.camera.W, self.camera.H
+        if not (_silhouette(trace) & ~seen).any():
+            return np.clip(box_full, -0.5, [w - 0.5, h - 0.5, w - 0.5, h - 0.5]), n_visible
+        u, v = g.points()
+        half = 0.5 / g.scale
+        return np.array([u[seen].min() - half, v[seen].min() - half, u[seen].max() + half, v[seen].max() + half]), \
+            n_visible
 
     @staticmethod
     def _grid_around(box: np.ndarray) -> Grid | None:
@@ -156,8 +185,7 @@ class TruthRecorder:
         o_b = R_b[0].T @ (T_wc[:3, 3] - p_b[0])
         d_b = D @ R_b[0]
         hit = np.zeros(len(D), bool)
-        for k in self.scene.body_range[name]:
-            s = self.scene.shapes[k]
+        for s in self._shapes(self.scene.body_range[name]):
             hit |= np.isfinite(INTERSECT[s.kind](s.R.T @ (o_b - s.t), d_b @ s.R, s.size))
         return hit.reshape(rows, cols)
 
