@@ -17,7 +17,8 @@ from pathlib import Path
 from fusion_eval.results import EvalResults, Metric, read_results
 from fusion_eval.rows import ROWS
 
-from fusion_data.files import atomic_write, check_out_dir, fs_error
+from fusion_data.errors import InputError
+from fusion_data.files import atomic_write, check_out_dir, os_error_cause
 
 _ORDER = {"rgb": 0, "xyz": 1, "fused": 2}
 
@@ -78,12 +79,13 @@ def write_tables(folder: str | Path, parts: Table) -> Path:
         InputError: a file cannot be written (a full disk).
     """
     folder = check_out_dir(folder, "table folder")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
-            atomic_write(folder / f"table.{suffix}", text + "\n")
-    except OSError as err:
-        raise fs_error(folder, err, "cannot write the tables") from err
+    for suffix, text in (("md", to_markdown(*parts)), ("csv", to_csv(*parts)), ("tex", to_latex(*parts))):
+        path = folder / f"table.{suffix}"
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, text + "\n")
+        except OSError as err:
+            raise InputError(f"{path}: cannot write the table: {os_error_cause(err)}") from err
     return folder / "table.md"
 
 

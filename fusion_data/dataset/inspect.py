@@ -11,7 +11,8 @@ import numpy as np
 
 from fusion_data.dataset.format import SPLITS, write_png
 from fusion_data.dataset.reader import Dataset, SampleRow
-from fusion_data.files import check_out_file, fs_error
+from fusion_data.errors import InputError
+from fusion_data.files import check_out_file, os_error_cause
 from fusion_data.subsets import SUBSETS
 
 BOX_WIDTH_BINS = (0, 10, 20, 40, 80, 160, 10_000)
@@ -126,6 +127,6 @@ def preview(ds: Dataset, path: Path, per_subset: int = 3, scale: float = 0.5) ->
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_png(path, mosaic)
-    except OSError as err:
-        raise fs_error(path, err, "cannot write the preview") from err
+    except OSError as err:  # named by the preview's path, not by the temporary file the error may name
+        raise InputError(f"{path}: cannot write the preview: {os_error_cause(err)}") from err
     return path
