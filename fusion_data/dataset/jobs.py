@@ -3,7 +3,8 @@
 One job per recording; when there are more workers than recordings, each
 recording is cut into time chunks so that every worker has one. A job's key
 names its part list, so the same recordings and worker count always give the
-same keys (which ``--resume`` relies on).
+same keys (which ``--resume`` relies on); a build resumed with another worker
+count has other keys and builds again what the old ones held.
 """
 
 from __future__ import annotations
@@ -30,10 +31,14 @@ class Job:
     start_ns: int | None = None  # camera stamps in [start, stop)
     stop_ns: int | None = None
     chunk: int = 0
+    chunks: int = 1  # how many chunks the recording is cut into
 
     @property
     def key(self) -> str:
-        return f"{self.index:04d}-{safe_name(self.name)}-{self.chunk:03d}"
+        """The job's name in ``.build/parts``: a chunk's key differs from a whole recording's (and from a chunk
+        of another cut), so a build resumed with another worker count never takes one for the other."""
+        key = f"{self.index:04d}-{safe_name(self.name)}-{self.chunk:03d}"
+        return key if self.chunks == 1 else f"{key}-of-{self.chunks:03d}"
 
     def holds(self, t: int) -> bool:
         """Whether a frame at ``t`` belongs to this job (always, unless it is a chunk)."""
@@ -88,5 +93,5 @@ def plan_jobs(entries: list[Entry], workers: int) -> list[Job]:
             t0, t1 = rec.span_ns
         edges = np.linspace(t0, t1 + 1, chunks + 1).astype(np.int64)
         for c in range(chunks):
-            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, int(edges[c]), int(edges[c + 1]), c))
+            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, int(edges[c]), int(edges[c + 1]), c, chunks))
     return jobs
