@@ -14,12 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from fusion_eval.compare import unique_names
 from fusion_eval.evaluate import EvalSettings, evaluate, row_summaries
 from fusion_eval.results import EvalResults, read_results
 from fusion_eval.table import column_label, table, to_csv, to_latex, to_markdown
 from fusion_train.export import export
 
-from fusion_data.errors import InputError
+from fusion_data.errors import ConfigError, InputError
 
 pytest.importorskip("onnxruntime")
 
@@ -78,6 +79,19 @@ def test_rows_of_the_subsets_present_only() -> None:
     assert list(rows) == ["GL"]  # no SUM of GL alone under the pooled row's name
     rows = row_summaries(dets[:3], truths[:3], subsets[:3], 1)
     assert list(rows) == ["GL", "LL", "CD", "SUM"]
+
+
+def test_unique_folder_names_of_several_models() -> None:
+    paths = [Path("runs/a/best.pt"), Path("runs/b/best.pt"), Path("m.onnx"), Path("x/c/last.pt"), Path("y/c/last.pt")]
+    assert unique_names(paths) == ["a-best.pt", "b-best.pt", "m.onnx", "c-last.pt-1", "c-last.pt-2"]
+
+
+def test_settings_refuse_unknown_subsets() -> None:
+    assert EvalSettings().subsets == ("GL", "LL", "CD", "GL-D")
+    with pytest.raises(ConfigError, match="subsets GL,XX: choose from GL, LL, CD, GL-D"):
+        EvalSettings(subsets=("GL", "XX"))  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="subsets"):
+        EvalSettings(subsets=())
 
 
 # --- a trained model, its exports, the files ----------------------------------------------------------------
