@@ -16,10 +16,10 @@ import fusion_data
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET_IN_WHEEL = "fusion_configs/rig/bit-mid40-zed2.yaml"
-IMPORT_NAMES = {"fusion_cli", "fusion_configs", "fusion_data", "fusion_eval", "fusion_train"}
+IMPORT_NAMES = {"fusion_cli", "fusion_configs", "fusion_data", "fusion_eval", "fusion_pipeline", "fusion_train"}
 # source folder -> import name (pyproject.toml's package-dir)
 SOURCE_PACKAGES = {"fusion_data": "fusion_data", "train": "fusion_train", "eval": "fusion_eval",
-                   "configs": "fusion_configs"}
+                   "pipeline": "fusion_pipeline", "configs": "fusion_configs"}
 ENV = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV", "PYTHONSTARTUP")}
 ENV.update(COLUMNS="200", NO_COLOR="1", TERM="dumb", PIP_NO_INPUT="1", PIP_DISABLE_PIP_VERSION_CHECK="1")
 
@@ -132,7 +132,7 @@ def test_wheel_installs_into_a_clean_venv(wheel, tmp_path):
     assert proc.stdout.strip() == f"fusion {fusion_data.__version__}"
 
     code = (
-        "import sys, fusion_data, fusion_cli.cli, fusion_configs, fusion_train, fusion_eval\n"
+        "import sys, fusion_data, fusion_cli.cli, fusion_configs, fusion_train, fusion_eval, fusion_pipeline\n"
         "from fusion_data.rig import load_rig\n"
         "from fusion_data.config import resolve_preset\n"
         "rig = load_rig('bit-mid40-zed2')\n"
@@ -173,7 +173,7 @@ def test_fusion_data_does_not_import_torch(module, tmp_path):
 
 
 def test_no_fusion_data_module_imports_torch(tmp_path):
-    """DESIGN: fusion_data must import without torch; every module of it, not only the ones above."""
+    """fusion_data must import without torch (dataset building runs without it): every module of it."""
     modules = []
     for path in sorted((ROOT / "fusion_data").rglob("*.py")):
         if "__pycache__" in path.parts:
