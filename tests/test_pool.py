@@ -77,3 +77,16 @@ def test_sigterm_raises_keyboard_interrupt_within_and_the_old_handler_comes_back
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)  # the handler runs at once; never reached
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_the_pool_imports_nothing_above_fusion_train() -> None:
+    """fusion_train sits below fusion_eval and fusion_pipeline: the pool must not import them (not even lazily)."""
+    import ast
+
+    import fusion_train.pool
+
+    tree = ast.parse(Path(fusion_train.pool.__file__).read_text(encoding="utf-8"))
+    imported = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    imported |= {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    tops = {name.split(".")[0] for name in imported}
+    assert "fusion_train" in tops and not tops & {"fusion_eval", "fusion_pipeline", "fusion_cli"}
