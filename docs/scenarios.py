@@ -77,7 +77,7 @@ def frame_with_points(path: Path, truth: dict, frame_index: int, window_ns: int 
     rng = np.linalg.norm(cam_pts, axis=1)
     colours = cv2.applyColorMap(np.clip(255 * (1 - rng / 25), 0, 255).astype(np.uint8)[:, None], cv2.COLORMAP_JET)
     out = image.copy()
-    for (u, v), c in zip(uv, colours[:, 0]):
+    for (u, v), c in zip(uv, colours[:, 0], strict=True):
         if 0 <= u < out.shape[1] and 0 <= v < out.shape[0]:
             out[int(v), int(u)] = c
     for obj in frame["objects"]:

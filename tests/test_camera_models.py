@@ -150,7 +150,7 @@ def test_decompose_projection_rejects_bad_matrices() -> None:
     rank2[2, :3] = rank2[0, :3] + rank2[1, :3]
     inf = P.copy()
     inf[0, 3] = np.inf
-    for M in bad + [rank2, inf, np.zeros((3, 4))]:
+    for M in [*bad, rank2, inf, np.zeros((3, 4))]:
         with pytest.raises(ConfigError):
             decompose_projection(M)
 

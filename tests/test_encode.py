@@ -282,7 +282,7 @@ def test_tf_message(enc: MessageEncoder) -> None:
     ]
     msg = deserialize(enc, enc.tf_message(STAMP, transforms), "tf2_msgs/msg/TFMessage")
     assert len(msg.transforms) == 2
-    for ts, (parent, child, tr, q) in zip(msg.transforms, transforms):
+    for ts, (parent, child, tr, q) in zip(msg.transforms, transforms, strict=True):
         check_header(enc, ts.header, STAMP, parent, 0)
         assert ts.child_frame_id == child
         t, r = ts.transform.translation, ts.transform.rotation

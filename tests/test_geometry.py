@@ -50,8 +50,8 @@ def assert_same_quat(q: np.ndarray, ref: np.ndarray, atol: float = 1e-9) -> None
 
 
 def assert_rotation(R: np.ndarray, atol: float = 1e-12) -> None:
-    I = np.broadcast_to(np.eye(3), R.shape)
-    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, I, atol=atol)
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    np.testing.assert_allclose(np.swapaxes(R, -1, -2) @ R, eye, atol=atol)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=atol)
 
 
@@ -64,7 +64,7 @@ def test_quat_to_rot_matches_pycolmap(seed: int) -> None:
     q = random_unit_quats(rng, 16)
     R = quat_to_rot(q)
     assert R.shape == (16, 3, 3)
-    for qi, Ri in zip(q, R):
+    for qi, Ri in zip(q, R, strict=True):
         ref = pycolmap.Rotation3d(qi).matrix()
         np.testing.assert_allclose(Ri, ref, atol=1e-12)
     assert_rotation(R)
@@ -142,7 +142,7 @@ def test_quat_to_rot_normalises(seed: int, scale: float) -> None:
     R = quat_to_rot(q * scales)
     assert_rotation(R, atol=1e-12)
     np.testing.assert_allclose(R, quat_to_rot(q), atol=1e-12)
-    for qi, Ri in zip(q, R):
+    for qi, Ri in zip(q, R, strict=True):
         np.testing.assert_allclose(Ri, pycolmap.Rotation3d(qi).matrix(), atol=1e-12)
     # -q is the same rotation
     np.testing.assert_allclose(quat_to_rot(-q), R, atol=1e-12)
@@ -189,14 +189,14 @@ def random_rigid(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray
     T[:, :3, :3] = R
     T[:, :3, 3] = t
     T[:, 3, 3] = 1
-    return T.reshape(shape + (4, 4))
+    return T.reshape((*shape, 4, 4))
 
 
 def test_rot_z() -> None:
     a = np.linspace(-4, 4, 9)
     R = rot_z(a)
     assert R.shape == (9, 3, 3)
-    for ai, Ri in zip(a, R):
+    for ai, Ri in zip(a, R, strict=True):
         np.testing.assert_allclose(Ri, rodrigues([0, 0, 1], ai), atol=1e-12)
     # counter-clockwise seen from +z: x goes to +y after a quarter turn
     np.testing.assert_allclose(rot_z(np.pi / 2) @ [1, 0, 0], [0, 1, 0], atol=1e-15)
@@ -229,9 +229,9 @@ def test_invert(shape: tuple[int, ...]) -> None:
     T = random_rigid(rng, shape)
     Ti = invert(T)
     assert Ti.shape == T.shape
-    I = np.broadcast_to(np.eye(4), T.shape)
-    np.testing.assert_allclose(T @ Ti, I, atol=1e-12)
-    np.testing.assert_allclose(Ti @ T, I, atol=1e-12)
+    eye = np.broadcast_to(np.eye(4), T.shape)
+    np.testing.assert_allclose(T @ Ti, eye, atol=1e-12)
+    np.testing.assert_allclose(Ti @ T, eye, atol=1e-12)
     np.testing.assert_allclose(Ti, np.linalg.inv(T), atol=1e-12)
 
 

@@ -534,7 +534,7 @@ def test_poses_of_tf_filters_parent_child(msgtype: str) -> None:
     for parent, child in [("world", "body"), ("/world", "body"), ("world", "/body")]:
         out = poses_of(msg, msgtype, parent, child)
         assert [s for s, _ in out] == [STAMP, STAMP + 2000]
-        for (_, T), i in zip(out, (0, 2)):
+        for (_, T), i in zip(out, (0, 2), strict=True):
             np.testing.assert_allclose(T, expected_T(poses[i][0], poses[i][2]), atol=1e-12)
     out = poses_of(msg, msgtype, "body", "world")
     assert len(out) == 1 and out[0][0] == STAMP + 3000
@@ -600,7 +600,7 @@ def test_camera_info_of(profile: str, model: str, D: list, colmap: str, params: 
     P = np.zeros((3, 4))
     P[:, :3] = K
     names = ("D", "K", "R", "P") if profile == "ros1" else ("d", "k", "r", "p")
-    arrays = dict(zip(names, (np.array(D, float), K.ravel(), np.eye(3).ravel(), P.ravel())))
+    arrays = dict(zip(names, (np.array(D, float), K.ravel(), np.eye(3).ravel(), P.ravel()), strict=True))
     roi = t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     msg = t["sensor_msgs/msg/CameraInfo"](header=header(profile, STAMP, "cam"), height=720, width=1280,
                                           distortion_model=model, binning_x=0, binning_y=0, roi=roi, **arrays)
@@ -660,7 +660,7 @@ def test_real_compressed_bags_tf(real_data: Path, name: str) -> None:
                 got += poses_of(msg, m.msgtype, parent, child)
                 slashed += len(poses_of(msg, m.msgtype, "/" + parent, "/" + child))  # leading '/' tolerated
             assert len(got) == len(want) == slashed > 0, (topic, parent, child)
-            for (stamp, T), (wstamp, p, q) in zip(got, want):
+            for (stamp, T), (wstamp, p, q) in zip(got, want, strict=True):
                 assert stamp == wstamp
                 np.testing.assert_allclose(T[:3, 3], p)
                 x, y, z, w = np.array(q) / np.linalg.norm(q)

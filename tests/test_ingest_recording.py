@@ -131,11 +131,11 @@ def test_lidar_and_camera_equal_across_formats(recordings) -> None:
         for logs in ([x[0] for x in lidar], [x[0] for x in camera], both):
             assert np.all(np.diff(logs) >= 0), fmt  # log-time order
         assert len(both) == len(lidar) + len(camera)
-        for a, b in zip(lidar, ref_lidar):
+        for a, b in zip(lidar, ref_lidar, strict=True):
             assert a[:3] == b[:3], fmt
             np.testing.assert_array_equal(a[3], b[3])
             np.testing.assert_array_equal(a[4], b[4])
-        for a, b in zip(camera, ref_camera):
+        for a, b in zip(camera, ref_camera, strict=True):
             assert a[:2] == b[:2], fmt
             np.testing.assert_array_equal(a[2], b[2])
 
@@ -354,7 +354,7 @@ def test_not_an_mcap(tmp_path: Path, name: str, data: bytes) -> None:
 def test_a_bad_file_among_good_ones(recordings, tmp_path: Path) -> None:
     bad = tmp_path / "bad.bag"
     bad.write_bytes(os.urandom(1000))
-    with pytest.raises(InputError, match="bad.bag"):
+    with pytest.raises(InputError, match=r"bad\.bag"):
         Recording([recordings["bag"], bad])
 
 
@@ -599,7 +599,7 @@ def test_ros2_mcap_with_service_channels(real_data: Path) -> None:
         assert rec.topics["/add_two_ints/_service_event"].msgtype == "example_interfaces/srv/AddTwoInts_Event"
         msgs = list(rec.messages(["/parameter_events"]))
         assert len(msgs) == 7
-        for m, (log, want) in zip(msgs, ref):
+        for m, (log, want) in zip(msgs, ref, strict=True):
             assert m.log_ns == log and m.serialization == "cdr"
             got = rec.deserialize(m)
             assert got.node == want.node

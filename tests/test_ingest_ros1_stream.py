@@ -71,7 +71,8 @@ def test_a_record_without_op_is_skipped_and_noted(tmp_path: Path) -> None:
                       chunk_info({0: 3}))
     assert got == [0, 2]  # the reading goes on after the bad record
     problems = state.problems()
-    assert problems[0] == f"the record at byte {first} is unreadable (no valid op field (op = b'')); what it held is lost"
+    assert problems[0] == (f"the record at byte {first} is unreadable (no valid op field (op = b'')); "
+                           "what it held is lost")
     assert problems[1] == "1 of the 3 messages the index lists were not read"
 
 
@@ -121,11 +122,12 @@ def test_a_cut_off_record_ends_the_read(tmp_path: Path) -> None:
     got, state = read(tmp_path, whole, chunk(body)[:-2])
     assert got == [0]
     assert state.damaged and state.offset == len(MAGIC) + len(whole)
-    assert state.problems() == [f"the data ends at byte {state.offset}: record data cut off ({len(body)} bytes expected)"]
+    want = f"the data ends at byte {state.offset}: record data cut off ({len(body)} bytes expected)"
+    assert state.problems() == [want]
 
 
 def test_not_a_bag(tmp_path: Path) -> None:
     path = tmp_path / "x.bag"
     path.write_bytes(b"#ROSBAG V1.2\n" + b"\0" * 20)
-    with pytest.raises(Ros1FormatError, match="x.bag"):
+    with pytest.raises(Ros1FormatError, match=r"x\.bag"):
         list(read_sequential(path, StreamState()))

@@ -264,7 +264,7 @@ def check_look_away(t: np.ndarray, off: np.ndarray, length: float, period: float
     np.testing.assert_allclose(ends - starts, length, atol=2 * dt)
     np.testing.assert_allclose(np.diff(starts), period, atol=2 * dt)
     peaks = []
-    for s, e in zip(starts, ends):
+    for s, e in zip(starts, ends, strict=True):
         win = (t >= s) & (t <= e)
         seg = off[win]
         assert (np.sign(seg) == np.sign(seg[len(seg) // 2])).all()
@@ -336,7 +336,7 @@ def test_rosette_directions(phase: float) -> None:
     idx = np.floor((xy + FOV / 2) / cell).astype(int).clip(0, len(g) - 1)
     fractions = []
     for T in (0.1, 0.4, 1.0):
-        k = int(round(T / 1e-5))
+        k = round(T / 1e-5)
         hit = np.zeros_like(in_disc)
         hit[idx[:k, 0], idx[:k, 1]] = True
         fractions.append((hit & in_disc).sum() / in_disc.sum())

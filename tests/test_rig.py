@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from fusion_data.camera_models import CAMERA_MODELS
-from fusion_data.config import dump_yaml, load_model, resolve_preset
+from fusion_data.config import dump_yaml
 from fusion_data.errors import ConfigError
 from fusion_data.rig import Camera, Rig, load_rig
 
@@ -248,7 +248,7 @@ def test_number_of_camera_params_follows_colmap(tmp_path, model):
     params = ([300.0, 320.0, 240.0] if one_focal else [300.0, 301.0, 320.0, 240.0]) + [0.0] * 12
     params = params[:n]
     assert len(Camera(model=model, width=640, height=480, params=params).params) == n
-    for wrong in (params[:-1], params + [0.0]):
+    for wrong in (params[:-1], [*params, 0.0]):
         data = _preset_data()
         data["camera"]["model"] = model
         data["camera"]["params"] = wrong

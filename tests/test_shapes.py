@@ -279,7 +279,7 @@ def test_float32_matches_float64(kind: str, seed: int) -> None:
     """The camera casts float32 rays against float32 sizes: same hits, t close to float64."""
     rng = np.random.default_rng(seed)
     size = random_size(rng, kind)
-    o, d, p, nrm, dist = entry_rays(rng, kind, size, 64, min_cos=0.3)
+    o, d, p, nrm, _ = entry_rays(rng, kind, size, 64, min_cos=0.3)
     # plus clear misses
     R = bounding_radius(kind, size)
     om = unit(rng.normal(size=(16, 3))) * R * 2.0

@@ -232,7 +232,7 @@ def test_imu_agrees_with_the_recorded_poses(hover):
     dt = 20_000_000
     R0, _ = body.at(t - dt)
     R1, _ = body.at(t + dt)
-    est = np.array([cv2.Rodrigues(a.T @ b)[0].ravel() / (2 * dt * 1e-9) for a, b in zip(R0, R1)])
+    est = np.array([cv2.Rodrigues(a.T @ b)[0].ravel() / (2 * dt * 1e-9) for a, b in zip(R0, R1, strict=True)])
     assert np.median(np.abs(est - gyro)) < 0.01
     acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z] for m in imu])
     assert np.mean(np.linalg.norm(acc, axis=1)) == pytest.approx(9.80665, abs=0.1)

@@ -30,7 +30,7 @@ def _reference(o, d, kinds, size, R, t):
     best = np.full(len(d), np.inf)
     which = np.full(len(d), -1)
     cos = np.zeros(len(d))
-    for s, (kind, sz, Rs, ts) in enumerate(zip(kinds, size, R, t)):
+    for s, (kind, sz, Rs, ts) in enumerate(zip(kinds, size, R, t, strict=True)):
         o_l = (o - ts) @ Rs
         d_l = d @ Rs
         tt = INTERSECT[kind](o_l, d_l, sz)

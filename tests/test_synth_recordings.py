@@ -127,7 +127,8 @@ def test_pointcloud2_and_jpeg_variants(recording):
 def test_images_and_camera_info(recording):
     s = recording(format="bag")
     data = _read(s.path, True)
-    for (_, stamp, img), (_, info_stamp, info) in zip(data[RIG.topics.camera], data[RIG.topics.camera_info]):
+    pairs = zip(data[RIG.topics.camera], data[RIG.topics.camera_info], strict=True)
+    for (_, stamp, img), (_, info_stamp, info) in pairs:
         assert img.encoding == "bgra8" and (img.height, img.width) == (376, 672) and img.step == 4 * 672
         pixels = np.asarray(img.data).reshape(376, 672, 4)
         assert np.all(pixels[..., 3] == 255)
@@ -173,7 +174,7 @@ def test_mcap_reader_reads_ros2_and_ros1_profiles(recording):
         reader = make_reader(f, decoder_factories=[Ros2Decoder()])
         assert reader.get_header().profile == "ros2"
         counts: dict[str, int] = {}
-        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=[RIG.topics.lidar, RIG.topics.pose]):
+        for schema, channel, _, decoded in reader.iter_decoded_messages(topics=[RIG.topics.lidar, RIG.topics.pose]):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == RIG.topics.lidar:
                 assert schema.name == "livox_ros_driver2/msg/CustomMsg"
@@ -189,7 +190,7 @@ def test_mcap_reader_reads_ros2_and_ros1_profiles(recording):
         assert by_topic[RIG.topics.lidar].metadata["md5sum"] == LIVOX_MD5
         assert summary.schemas[by_topic[RIG.topics.lidar].schema_id].name == "livox_ros_driver/CustomMsg"
         n = 0
-        for _, channel, _, decoded in reader.iter_decoded_messages(topics=[RIG.topics.lidar]):
+        for _, _, _, decoded in reader.iter_decoded_messages(topics=[RIG.topics.lidar]):
             assert len(decoded.points) == 1000
             n += 1
         assert n == 150

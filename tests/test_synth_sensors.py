@@ -45,10 +45,10 @@ def test_street_lamp_lights_the_target_at_night(by_scenario):
         s = by_scenario[sc]
         truth = load_truth(s.truth)
         vals = []
-        for img, frame in zip(_images(s.path), truth["frames"]):
+        for img, frame in zip(_images(s.path), truth["frames"], strict=True):
             for obj in frame["objects"]:
                 if obj["visible"] and obj["visible_pixels"] > 30:
-                    x0, y0, x1, y1 = (int(round(v)) for v in obj["box"])
+                    x0, y0, x1, y1 = (round(v) for v in obj["box"])
                     x0, y0 = max(x0, 0), max(y0, 0)
                     inner = img[y0 : y1 + 1, x0 : x1 + 1].astype(float).max(axis=2)
                     vals.append(np.percentile(inner, 90) - np.median(img.max(axis=2)))

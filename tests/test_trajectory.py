@@ -45,7 +45,7 @@ def rodrigues(axis: np.ndarray, angle: float) -> np.ndarray:
 def yaw_matrix(psi: np.ndarray | float) -> np.ndarray:
     psi = np.asarray(psi, float)
     c, s = np.cos(psi), np.sin(psi)
-    R = np.zeros(psi.shape + (3, 3))
+    R = np.zeros((*psi.shape, 3, 3))
     R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
     return R
 

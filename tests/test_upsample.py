@@ -61,10 +61,7 @@ def brute_force(uv: np.ndarray, xyz: np.ndarray, width: int, height: int, kernel
     xyz = np.asarray(xyz, float).reshape(-1, 3)
     keep = kept_points(uv, xyz, width, height)
     pos, P = window_positions(uv[keep], gamma), xyz[keep]
-    if kr_mode == "paper":
-        d = np.abs(P)
-    else:
-        d = np.repeat(np.linalg.norm(P, axis=1, keepdims=True), 3, axis=1)
+    d = np.abs(P) if kr_mode == "paper" else np.repeat(np.linalg.norm(P, axis=1, keepdims=True), 3, axis=1)
     d_max = np.maximum(d.max(axis=0), KR_FLOOR_M) if len(P) else np.ones(3)
     kr = (np.maximum(d, KR_FLOOR_M) / d_max) ** -0.5
     value = np.abs(P) if sign == "abs" else P

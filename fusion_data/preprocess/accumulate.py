@@ -91,7 +91,7 @@ def accumulate(scans: Sequence[Scan], trajectory: PoseTrajectory, T_body_lidar: 
         missing = [s.stamp_ns for s in scans if s.offsets_ns is None]
         if missing:
             raise InputError(f"scan at {missing[0]} ns has no per-point times: cannot deskew")
-        for scan, n in zip(scans, sizes):
+        for scan, n in zip(scans, sizes, strict=True):
             if len(scan.offsets_ns) != n:  # type: ignore[arg-type]
                 raise InputError(f"scan at {scan.stamp_ns} ns: {len(scan.offsets_ns)} per-point times "  # type: ignore[arg-type]
                                  f"for {n} points")

@@ -1,7 +1,8 @@
 """Rigid-body geometry on numpy arrays, vectorised over many poses: SE(3), quaternions, interpolation.
 
 Conventions: ``T_a_b`` is a 4x4 matrix mapping points from frame b into
-frame a; points are (N, 3) rows; quaternions are in ROS's (x, y, z, w) order. Every function accepts a single pose or a stack (..., 4, 4).
+frame a; points are (N, 3) rows; quaternions are in ROS's (x, y, z, w) order.
+Every function accepts a single pose or a stack (..., 4, 4).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ def quat_to_rot(q: np.ndarray) -> np.ndarray:
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz = x * y, x * z, y * z
     wx, wy, wz = w * x, w * y, w * z
-    R = np.empty(q.shape[:-1] + (3, 3))
+    R = np.empty((*q.shape[:-1], 3, 3))
     R[..., 0, 0] = 1 - 2 * (yy + zz)
     R[..., 0, 1] = 2 * (xy - wz)
     R[..., 0, 2] = 2 * (xz + wy)
@@ -76,14 +77,14 @@ def rot_to_quat(R: np.ndarray) -> np.ndarray:
     q[i, 2] = 0.25 * s[i]
     q *= np.where(q[:, 3:4] < 0, -1.0, 1.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return q.reshape(R.shape[:-2] + (4,))
+    return q.reshape((*R.shape[:-2], 4))
 
 
 def rot_z(angle: np.ndarray | float) -> np.ndarray:
     """Rotations (..., 3, 3) about z by ``angle`` radians (counter-clockwise seen from +z)."""
     a = np.asarray(angle, dtype=np.float64)
     c, s = np.cos(a), np.sin(a)
-    R = np.zeros(a.shape + (3, 3))
+    R = np.zeros((*a.shape, 3, 3))
     R[..., 0, 0] = c
     R[..., 0, 1] = -s
     R[..., 1, 0] = s
@@ -97,7 +98,7 @@ def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     shape = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
-    T = np.zeros(shape + (4, 4))
+    T = np.zeros((*shape, 4, 4))
     T[..., :3, :3] = R
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0

@@ -85,10 +85,9 @@ class PoseTrajectory:
         nearest = np.where(d_lo <= d_hi, lo, hi)
         gap = np.minimum(d_lo, d_hi)
         outside = (t < self.stamps[0]) | (t > self.stamps[-1])
-        if mode == "closest":
-            bad = gap > self.tolerance_ns
-        else:
-            bad = outside | (gap > self.tolerance_ns)
+        bad = gap > self.tolerance_ns
+        if mode != "closest":
+            bad |= outside
         if bad.any():
             self._raise(t[np.argmax(bad)], mode)
         if mode == "closest":

@@ -125,7 +125,7 @@ def upsample(uv: np.ndarray, xyz: np.ndarray, width: int, height: int,
     elif params.method == "reordered":
         _scatter(uv, keep, weighted, kr, half, params.kd_cap, x0, y0, acc)
     else:
-        n = int(round(1.0 / params.gamma))
+        n = round(1.0 / params.gamma)
         _scatter_table(uv, keep, weighted, kr, half, n, kd_table(half, n, params.kd_cap), x0, y0, acc)
     _divide(acc, out[y0:y1, x0:x1], valid[y0:y1, x0:x1])
     return out, valid
@@ -142,7 +142,7 @@ def _inside(uv, xyz, width, height, half, keep):
               and math.isfinite(xyz[i, 1]) and math.isfinite(xyz[i, 2]))
         keep[i] = ok
         if ok:
-            cu, cv = int(math.floor(u + 0.5)), int(math.floor(v + 0.5))
+            cu, cv = math.floor(u + 0.5), math.floor(v + 0.5)
             x0, x1 = min(x0, cu - half), max(x1, cu + half + 1)
             y0, y1 = min(y0, cv - half), max(y1, cv + half + 1)
     if x1 <= x0:
@@ -205,7 +205,7 @@ def _scatter(uv, keep, a, b, half, cap, x0, y0, acc):
         if not keep[i]:
             continue
         u, v = uv[i, 0] - x0, uv[i, 1] - y0
-        cu, cv = int(math.floor(u + 0.5)), int(math.floor(v + 0.5))
+        cu, cv = math.floor(u + 0.5), math.floor(v + 0.5)
         for y in range(max(cv - half, 0), min(cv + half + 1, height)):
             row = acc[y]
             dy2 = (y - v) * (y - v)
@@ -222,8 +222,8 @@ def _scatter_table(uv, keep, a, b, half, steps, table, x0, y0, acc):
         if not keep[i]:
             continue
         # position in whole steps of 1/steps pixel, its window centre and sub-pixel offset index
-        au = int(math.floor((uv[i, 0] - x0) * steps + 0.5))
-        av = int(math.floor((uv[i, 1] - y0) * steps + 0.5))
+        au = math.floor((uv[i, 0] - x0) * steps + 0.5)
+        av = math.floor((uv[i, 1] - y0) * steps + 0.5)
         cu = (2 * au + steps) // (2 * steps)
         cv = (2 * av + steps) // (2 * steps)
         weights = table[av - cv * steps + mid, au - cu * steps + mid]

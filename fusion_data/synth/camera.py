@@ -264,7 +264,10 @@ class CameraSim:
         return Render(self._sensor(radiance, rng), full.index.astype(np.int32), full.depth, fine)
 
     def _place(self, t: float, T_wc: np.ndarray) -> list[tuple[int, Shape, tuple[int, int, int, int]]]:
-        """Put every shape at its pose of time ``t`` (into the shape table); (index, shape, pixel box) of those in view."""
+        """Put every shape at its pose of time ``t`` (into the shape table).
+
+        Returns (index, shape, pixel box) of the shapes in view.
+        """
         R_wc, o = T_wc[:3, :3], T_wc[:3, 3]
         out = []
         for k, shape, R_ws, t_ws in self.placed_shapes(t):
@@ -287,7 +290,7 @@ class CameraSim:
         silhouette = np.zeros((rows, cols), bool) if silhouette_of is not None else None
         unmarked = np.zeros((1, 1), bool)
         tab = self.table
-        for k, shape, box in boxes:
+        for k, _, box in boxes:
             win = grid.window(box)
             if win is None:
                 continue

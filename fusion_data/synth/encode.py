@@ -86,13 +86,15 @@ class MessageEncoder:
             position=t["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
             orientation=self._quat(q),
         )
-        return self._serialize(t["geometry_msgs/msg/PoseStamped"](header=self.header(stamp_ns, frame_id, seq), pose=pose))
+        header = self.header(stamp_ns, frame_id, seq)
+        return self._serialize(t["geometry_msgs/msg/PoseStamped"](header=header, pose=pose))
 
     def twist_stamped(self, stamp_ns: int, frame_id: str, seq: int, v: np.ndarray, w: np.ndarray) -> bytes:
         """geometry_msgs/TwistStamped: linear ``v`` and angular ``w`` velocity."""
         t = self.types
         twist = t["geometry_msgs/msg/Twist"](linear=self._vec(v), angular=self._vec(w))
-        return self._serialize(t["geometry_msgs/msg/TwistStamped"](header=self.header(stamp_ns, frame_id, seq), twist=twist))
+        header = self.header(stamp_ns, frame_id, seq)
+        return self._serialize(t["geometry_msgs/msg/TwistStamped"](header=header, twist=twist))
 
     def imu(self, stamp_ns: int, frame_id: str, seq: int, q: np.ndarray, w: np.ndarray, a: np.ndarray) -> bytes:
         """sensor_msgs/Imu with orientation, angular velocity and specific force."""

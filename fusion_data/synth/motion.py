@@ -9,9 +9,10 @@ differences of these functions (h = 1 ms, errors far below sensor noise).
 
 Detector flights (the paper's experiments): ``hover`` with drift, ``line``
 back and forth, ``square`` (corner to corner, stopping at each corner as a
-waypoint mission does) and ``circle`` around the target. The detector yaws to face the target with a slow oscillation, and in
-look-away windows turns far enough that the target leaves the image, which
-gives the background-only negatives each subset needs.
+waypoint mission does) and ``circle`` around the target. The detector yaws
+to face the target with a slow oscillation, and in look-away windows turns
+far enough that the target leaves the image, which gives the
+background-only negatives each subset needs.
 """
 
 from __future__ import annotations

@@ -63,8 +63,8 @@ def _hash01(ix: int, iy: int, iz: int, seed: int) -> float:
 def _noise(img: np.ndarray, u: float, v: float, offset: int) -> float:
     size = img.shape[0]
     shift = (offset * 7919) % (size * size)
-    iu = (int(math.floor(u * _NOISE_TEXELS)) + shift) % size
-    iv = (int(math.floor(v * _NOISE_TEXELS)) + shift // size) % size
+    iu = (math.floor(u * _NOISE_TEXELS) + shift) % size
+    iv = (math.floor(v * _NOISE_TEXELS) + shift // size) % size
     return img[iv, iu]
 
 
@@ -149,11 +149,11 @@ def shade(D: np.ndarray, depth: np.ndarray, index: np.ndarray, o: np.ndarray,
             if k == 0:  # ground: mip level from the sample's footprint
                 nx, ny, nz = 0.0, 0.0, 1.0
                 footprint = t * pixel_angle / math.sqrt(max(abs(dz), 0.02))
-                level = int(math.floor(math.log2(max(footprint / texel, 1.0)) + 0.5))
+                level = math.floor(math.log2(max(footprint / texel, 1.0)) + 0.5)
                 level = min(level, n_levels - 1)
                 n = atlas_sizes[level]
-                iu = int(math.floor(wx / ground_metres * n)) % n
-                iv = int(math.floor(wy / ground_metres * n)) % n
+                iu = math.floor(wx / ground_metres * n) % n
+                iv = math.floor(wy / ground_metres * n) % n
                 j = atlas_offsets[level] + iv * n + iu
                 ar, ag, ab = atlas[j, 0], atlas[j, 1], atlas[j, 2]
             else:
@@ -174,9 +174,9 @@ def shade(D: np.ndarray, depth: np.ndarray, index: np.ndarray, o: np.ndarray,
                 spec = m[5]
                 er, eg, eb = m[6] * m[0], m[6] * m[1], m[6] * m[2]
                 if tex == 5 and L[23] > 0 and f < 0.5:  # some window panes are lit at night
-                    cx = int(math.floor(px / scale))
-                    cy = int(math.floor(py / scale))
-                    cz = int(math.floor(pz / (1.2 * scale)))
+                    cx = math.floor(px / scale)
+                    cy = math.floor(py / scale)
+                    cz = math.floor(pz / (1.2 * scale))
                     if _hash01(cx, cy, cz, offset) < L[23]:
                         er += _LIT_WINDOW[0]
                         eg += _LIT_WINDOW[1]

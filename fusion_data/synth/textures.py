@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 
 
-def fractal_image(rng: np.random.Generator, size: int, beta: float = 2.0, max_cycles: float | None = None) -> np.ndarray:
+def fractal_image(rng: np.random.Generator, size: int, beta: float = 2.0,
+                  max_cycles: float | None = None) -> np.ndarray:
     """Seamlessly tileable fractal noise (size, size) in [0, 1].
 
     White noise shaped in the Fourier domain to a 1/f^beta power spectrum

@@ -15,6 +15,7 @@ darkness; GL-D is daylight with the distractor instead of the target.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import get_args
 
@@ -206,6 +207,105 @@ def _lighting(scenario: str, rng: np.random.Generator, lamp_pos: np.ndarray | No
     raise ValueError(f"unknown scenario {scenario!r}")
 
 
+@dataclass
+class _Site:
+    """What every layout builder needs: where the target hovers, where nothing may stand, the layout's rng."""
+
+    rng: np.random.Generator
+    placer: _Placer
+    target_home: np.ndarray
+    keep_out: float  # radius around the target kept free of scenery (m)
+    orbit: bool  # the detector flies around the target (square, circle)
+    behind: float  # direction from the target away from the detector (rad)
+
+
+def _field(site: _Site) -> list[Shape]:
+    """Open grass: deciduous trees, bushes, a fence behind the target."""
+    rng, placer, static = site.rng, site.placer, []
+    for _ in range(int(rng.integers(8, 15))):
+        xy = placer.place(3.0, site.keep_out + 4, 35)
+        if xy is not None:
+            static += _tree(xy, rng, conifer=bool(rng.random() < 0.2), dark=False)
+    for _ in range(int(rng.integers(4, 9))):
+        xy = placer.place(1.2, site.keep_out + 1, 20)
+        if xy is not None:
+            r = rng.uniform(0.5, 1.2)
+            bush = Material(tuple(rng.uniform([0.05, 0.1, 0.03], [0.1, 0.2, 0.06])), 18, "leaves", 0.3)
+            static.append(Shape("ellipsoid", (r, r * 1.2, r * 0.7), bush, t=(xy[0], xy[1], r * 0.4)))
+    fence = Material((0.35, 0.28, 0.2), 20, "noise", 0.2)
+    fx = site.target_home[:2] + (site.keep_out + 9) * _v(np.cos(site.behind), np.sin(site.behind))
+    for k in range(-6, 7):
+        p = fx + k * 1.5 * _v(-np.sin(site.behind), np.cos(site.behind))
+        static.append(Shape("box", (0.05, 0.05, 0.6), fence, t=(p[0], p[1], 0.6)))
+    return static
+
+
+def _street(site: _Site) -> list[Shape]:
+    """Buildings along a road and parked cars."""
+    rng, placer, static = site.rng, site.placer, []
+    for _ in range(int(rng.integers(5, 9))):
+        xy = placer.place(7.0, site.keep_out + 7, 40)
+        if xy is not None:
+            static += _building(xy, rng, heading=float(np.arctan2(xy[1], xy[0])), dark=False)
+    car = [(0.6, 0.05, 0.05), (0.1, 0.15, 0.4), (0.8, 0.8, 0.8), (0.05, 0.05, 0.05)]
+    for _ in range(int(rng.integers(2, 6))):
+        xy = placer.place(2.5, site.keep_out + 1, 18)
+        if xy is not None:
+            m = Material(car[int(rng.integers(len(car)))], 40, specular=0.8)
+            h = float(rng.uniform(0, np.pi))
+            R = np.array([[np.cos(h), -np.sin(h), 0], [np.sin(h), np.cos(h), 0], [0, 0, 1]])
+            static += [Shape("box", (2.2, 0.9, 0.5), m, R=R, t=(xy[0], xy[1], 0.65))]
+    return static
+
+
+def _forest(site: _Site) -> list[Shape]:
+    """A dense stand of dark conifers behind the target (all around it when the detector orbits)."""
+    static: list[Shape] = []
+    for _ in range(int(site.rng.integers(25, 40))):
+        xy = site.placer.place(1.4, site.keep_out + 2, 30, bearing=site.behind if not site.orbit else None,
+                               spread=np.radians(70) if not site.orbit else np.pi)
+        if xy is not None:
+            static += _tree(xy, site.rng, conifer=True, dark=True)
+    return static
+
+
+def _hangar(site: _Site) -> list[Shape]:
+    """Dark walls (one, or four around an orbit) and crates close behind the target."""
+    rng, static = site.rng, []
+    wall = Material(tuple(rng.uniform(0.04, 0.08) * np.ones(3)), 12, "noise", 1.5)
+    dist = site.keep_out + rng.uniform(2, 6)
+    for k in range(4 if site.orbit else 1):
+        a = site.behind + k * np.pi / 2
+        c = site.target_home[:2] + dist * _v(np.cos(a), np.sin(a))
+        R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        static.append(Shape("box", (0.3, dist * 1.6, 4.0), wall, R=R, t=(c[0], c[1], 4.0)))
+    crate = Material((0.12, 0.1, 0.07), 20, "noise", 0.3)
+    for _ in range(int(rng.integers(3, 7))):
+        xy = site.placer.place(1.0, site.keep_out + 0.5, dist - 0.8)
+        if xy is not None:
+            size = rng.uniform(0.3, 0.7)
+            static.append(Shape("box", (size, size, size), crate, t=(xy[0], xy[1], size)))
+    return static
+
+
+#: The scenery of each layout.
+_LAYOUTS: dict[str, Callable[[_Site], list[Shape]]] = {
+    "field": _field, "street": _street, "forest": _forest, "hangar": _hangar,
+}
+
+
+def _street_lamp(site: _Site, bearing: float) -> tuple[list[Shape], np.ndarray]:
+    """A lamp post close beside the target, 70-110 degrees off the detector's bearing: at night it lights
+    the side the camera sees, and it stays clear of the detector's path. Its shapes and the lamp's position."""
+    rng = site.rng
+    a = bearing + rng.choice([-1.0, 1.0]) * rng.uniform(1.2, 1.9)
+    r = (site.keep_out if site.orbit else 2.0) + rng.uniform(0.5, 2.0)
+    xy = site.target_home[:2] + r * _v(np.cos(a), np.sin(a))
+    height = float(rng.uniform(4.0, 5.5))
+    site.placer.taken.append((xy, 0.5))
+    return _lamp_post(xy, height), _v(xy[0], xy[1], height)
+
+
 def build_world(scenario: str, flight: str, seed: int, layout: str = "auto",
                 look_away_fraction: float = 0.15) -> World:
     """Build the world, lighting and motions for one recording, deterministically from ``seed``."""
@@ -224,79 +324,14 @@ def build_world(scenario: str, flight: str, seed: int, layout: str = "auto",
     keep_out = params.distance * (1.5 if flight == "square" else 1.0) + 2.5 if orbit else 3.0
     det_start = detector.position(np.zeros(1))[0]
     placer = _Placer(r_layout, target_home, keep_out, None if orbit else (det_start, target_home))
-    behind = params.bearing + np.pi  # direction from the target away from the detector
-    # A street lamp stands close beside the target so that at night it lights it
-    # (LL); the street layout has one in daylight too. Placed first so nothing
-    # else stands on it.
-    lamp_pos = None
-    lamp_shapes: list[Shape] = []
-    if scenario == "LL" or layout == "street":
-        # beside the target, 70-110 degrees off the detector's bearing: it lights the
-        # side the camera sees and stays clear of the detector's path
-        a = params.bearing + r_layout.choice([-1.0, 1.0]) * r_layout.uniform(1.2, 1.9)
-        r = (keep_out if orbit else 2.0) + r_layout.uniform(0.5, 2.0)
-        xy = target_home[:2] + r * _v(np.cos(a), np.sin(a))
-        height = float(r_layout.uniform(4.0, 5.5))
-        lamp_shapes = _lamp_post(xy, height)
-        lamp_pos = _v(xy[0], xy[1], height)
-        placer.taken.append((xy, 0.5))
-
-    static: list[Shape] = []
-    dark_bg = layout in ("forest", "hangar")
-
-    if layout == "field":
-        for _ in range(int(r_layout.integers(8, 15))):
-            xy = placer.place(3.0, keep_out + 4, 35)
-            if xy is not None:
-                static += _tree(xy, r_layout, conifer=bool(r_layout.random() < 0.2), dark=False)
-        for _ in range(int(r_layout.integers(4, 9))):
-            xy = placer.place(1.2, keep_out + 1, 20)
-            if xy is not None:
-                r = r_layout.uniform(0.5, 1.2)
-                bush = Material(tuple(r_layout.uniform([0.05, 0.1, 0.03], [0.1, 0.2, 0.06])), 18, "leaves", 0.3)
-                static.append(Shape("ellipsoid", (r, r * 1.2, r * 0.7), bush, t=(xy[0], xy[1], r * 0.4)))
-        fence = Material((0.35, 0.28, 0.2), 20, "noise", 0.2)
-        fx = target_home[:2] + (keep_out + 9) * _v(np.cos(behind), np.sin(behind))
-        for k in range(-6, 7):
-            p = fx + k * 1.5 * _v(-np.sin(behind), np.cos(behind))
-            static.append(Shape("box", (0.05, 0.05, 0.6), fence, t=(p[0], p[1], 0.6)))
-    elif layout == "street":
-        for _ in range(int(r_layout.integers(5, 9))):
-            xy = placer.place(7.0, keep_out + 7, 40)
-            if xy is not None:
-                static += _building(xy, r_layout, heading=float(np.arctan2(xy[1], xy[0])), dark=False)
-        car = [(0.6, 0.05, 0.05), (0.1, 0.15, 0.4), (0.8, 0.8, 0.8), (0.05, 0.05, 0.05)]
-        for _ in range(int(r_layout.integers(2, 6))):
-            xy = placer.place(2.5, keep_out + 1, 18)
-            if xy is not None:
-                m = Material(car[int(r_layout.integers(len(car)))], 40, specular=0.8)
-                h = float(r_layout.uniform(0, np.pi))
-                static += [Shape("box", (2.2, 0.9, 0.5), m, R=np.array([[np.cos(h), -np.sin(h), 0], [np.sin(h), np.cos(h), 0], [0, 0, 1]]), t=(xy[0], xy[1], 0.65))]
-    elif layout == "forest":
-        for _ in range(int(r_layout.integers(25, 40))):
-            xy = placer.place(1.4, keep_out + 2, 30, bearing=behind if not orbit else None,
-                              spread=np.radians(70) if not orbit else np.pi)
-            if xy is not None:
-                static += _tree(xy, r_layout, conifer=True, dark=True)
-    elif layout == "hangar":
-        wall = Material(tuple(r_layout.uniform(0.04, 0.08) * np.ones(3)), 12, "noise", 1.5)
-        dist = keep_out + r_layout.uniform(2, 6)
-        for k in range(4 if orbit else 1):
-            a = behind + k * np.pi / 2
-            c = target_home[:2] + dist * _v(np.cos(a), np.sin(a))
-            R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-            static.append(Shape("box", (0.3, dist * 1.6, 4.0), wall, R=R, t=(c[0], c[1], 4.0)))
-        crate = Material((0.12, 0.1, 0.07), 20, "noise", 0.3)
-        for _ in range(int(r_layout.integers(3, 7))):
-            xy = placer.place(1.0, keep_out + 0.5, dist - 0.8)
-            if xy is not None:
-                s = r_layout.uniform(0.3, 0.7)
-                static.append(Shape("box", (s, s, s), crate, t=(xy[0], xy[1], s)))
-
-    static += lamp_shapes
-    bodies: dict[str, tuple[list[Shape], Motion]] = {}
+    site = _Site(r_layout, placer, target_home, keep_out, orbit, behind=params.bearing + np.pi)
+    # The lamp lights the target at night (LL); the street layout has one in daylight too.
+    # It is placed first, so that nothing else stands on it.
+    lamp_shapes, lamp_pos = _street_lamp(site, params.bearing) if scenario == "LL" or layout == "street" \
+        else ([], None)
+    static = _LAYOUTS[layout](site) + lamp_shapes
     uav_name = "distractor" if scenario == "GL-D" else "target"
-    bodies[uav_name] = (model(uav_name), hovering_uav(r_uav, target_home))
+    bodies = {uav_name: (model(uav_name), hovering_uav(r_uav, target_home))}
 
     lighting = _lighting(scenario, r_light, lamp_pos if scenario == "LL" else None)
     sky = fractal_image(r_tex, 256, beta=2.5)
@@ -305,6 +340,6 @@ def build_world(scenario: str, flight: str, seed: int, layout: str = "auto",
         lighting=lighting, ground=_ground(r_tex, layout), sky_clouds=sky, target_home=target_home,
         flight={"kind": flight, "distance_m": params.distance, "bearing_rad": params.bearing,
                 "altitude_m": params.altitude, "speed_mps": params.speed,
-                "dark_background": dark_bg},
+                "dark_background": layout in ("forest", "hangar")},
         seed=seed,
     )
