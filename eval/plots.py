@@ -37,7 +37,7 @@ def pr_curve_png(path: Path, curves: Sequence[tuple[str, np.ndarray, np.ndarray,
         colour = _COLOURS[k % len(_COLOURS)]
         if len(recall):
             env = np.maximum.accumulate(precision[::-1])[::-1]
-            pts = np.array([px(0, env[0])] + [px(r, p) for r, p in zip(recall, env)], np.int32)
+            pts = np.array([px(0, env[0])] + [px(r, p) for r, p in zip(recall, env, strict=True)], np.int32)
             cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
         text = f"{label}: AP {ap * 100:.2f}" if ap is not None else f"{label}: no ground truth"
         cv2.putText(img, text, (left + 10, top + ph - 14 - 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1)
@@ -51,7 +51,7 @@ def annotate(bgr: np.ndarray, truths: np.ndarray, detections: np.ndarray, classe
     Boxes are in edge coordinates (the image's left edge at x = 0).
     """
     img = bgr.copy()
-    for c, x0, y0, x1, y1 in truths:
+    for _cls, x0, y0, x1, y1 in truths:
         cv2.rectangle(img, (round(x0), round(y0)), (round(x1) - 1, round(y1) - 1),
                       (60, 220, 60), 1)
     for x0, y0, x1, y1, score, c, sx, sy, sw, sh in detections[detections[:, 4] >= threshold]:

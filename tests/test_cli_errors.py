@@ -150,7 +150,8 @@ def test_wrong_output_paths_fail_before_any_work(tmp_path):
     before = _snapshot(tmp_path)
     cases = [
         # the model does not exist: the error is about --out, so --out was checked first
-        (["eval", "missing.pt", "--data", str(ds), "--out", "results"], "results: the evaluation folder is an existing file"),
+        (["eval", "missing.pt", "--data", str(ds), "--out", "results"],
+         "results: the evaluation folder is an existing file"),
         (["inspect", str(ds), "--preview", "folder"], "folder: the preview file is an existing folder"),
         (["synth", "--duration", "0.3", "afile/x.bag"], "afile: the recording's folder is an existing file"),
         (["table", "missing.json", "--out", "results"], "results: the table folder is an existing file"),
@@ -257,7 +258,7 @@ def test_the_fake_detector_evaluates_without_a_full_disk(tmp_path, monkeypatch, 
     monkeypatch.setattr(evaluate, "load_runner", lambda path, device: _fake_runner(Path(path)))
     status, out, err = in_process("-q", "eval", "m.pt", "--data", str(ds), "--out", str(tmp_path / "eval"),
                                   "--device", "cpu")
-    assert status == 0, err
+    assert status == 0 and out == "", err  # quiet: the summary is not printed
     assert sorted(p.name for p in (tmp_path / "eval").iterdir()) == [
         "detections.coco.json", "examples", "ground_truth.coco.json", "pr", "results.json"]
     assert not list(tmp_path.glob(".*"))  # no staging folder left
@@ -367,7 +368,7 @@ def test_ctrl_c_in_synth_leaves_nothing_and_exits_130(tmp_path):
         time.sleep(0.05)
     time.sleep(0.5)  # inside the recording loop
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=120)
     assert _one_error_line(proc.returncode, err, "fusion: interrupted", 130) == "fusion: interrupted"
     assert _snapshot(tmp_path) == before  # no recording, no sidecar, nothing staged
 

@@ -386,7 +386,7 @@ def test_yolo_round_trip(case):
     text = to_yolo_lines(boxes, w, h)
     lines = text.splitlines()
     assert len(lines) == len(boxes)
-    for line, b in zip(lines, boxes):  # the numbers, by the pixel-centre convention
+    for line, b in zip(lines, boxes, strict=True):  # the numbers, by the pixel-centre convention
         c, cx, cy, bw, bh = _floats(line)
         assert c == b.cls
         assert cx == pytest.approx(((b.x0 + b.x1) / 2 + 0.5) / w, abs=1e-6)
@@ -396,7 +396,7 @@ def test_yolo_round_trip(case):
     back, problems = parse_yolo(text, w, h, 3, "r.txt")
     assert problems == []
     assert len(back) == len(boxes)
-    for a, b in zip(back, boxes):
+    for a, b in zip(back, boxes, strict=True):
         assert a.cls == b.cls
         tol = 1e-6 * max(w, h) + 1e-9
         assert np.allclose([a.x0, a.y0, a.x1, a.y1], [b.x0, b.y0, b.x1, b.y1], atol=tol)
@@ -494,7 +494,7 @@ def test_read_coco_equals_yolo(tmp_path):
         expect, problems = parse_yolo(text, W, H, 2, sid)
         assert problems == []
         assert len(got[sid]) == len(expect)
-        for a, b in zip(got[sid], expect):
+        for a, b in zip(got[sid], expect, strict=True):
             assert a.cls == b.cls
             assert np.allclose([a.x0, a.y0, a.x1, a.y1], [b.x0, b.y0, b.x1, b.y1], atol=1e-9)
     # and in pixels: the whole image is [-0.5, -0.5, W - 0.5, H - 0.5]
@@ -554,7 +554,7 @@ def test_read_coco_missing_or_broken_file(tmp_path):
     with pytest.raises(InputError, match="no such COCO file"):
         read_coco(tmp_path / "none.json", ["s1"], W, H, CLASSES)
     (tmp_path / "bad.json").write_text("{not json")
-    with pytest.raises(InputError, match="bad.json"):
+    with pytest.raises(InputError, match=r"bad\.json"):
         read_coco(tmp_path / "bad.json", ["s1"], W, H, CLASSES)
 
 
@@ -656,7 +656,7 @@ def test_read_manifest_config_errors(recs, text, words):
 def test_read_manifest_csv_errors(recs):
     m = recs / "m.csv"
     m.write_text("path,subset,split\nrecs/a.bag,GL,train\nrecs/a.bag,GL,dev\n")
-    with pytest.raises(ConfigError, match="entry 2.*dev"):
+    with pytest.raises(ConfigError, match=r"entry 2.*dev"):
         read_manifest(m)
     m.write_text("path,subset,weather\nrecs/a.bag,GL,sun\n")
     with pytest.raises(ConfigError, match="weather"):
@@ -739,7 +739,7 @@ def test_label_config_needs():
     assert validate(LabelConfig, {"source": "dir", "path": "labels/"}, "x").path == "labels/"
     assert validate(LabelConfig, {"source": "topic", "topic": "/t"}, "x").topic == "/t"
     assert validate(BuildConfig, {}, "x").labels.source == "auto"
-    with pytest.raises(ConfigError, match="labels.source"):
+    with pytest.raises(ConfigError, match=r"labels\.source"):
         validate(BuildConfig, {"labels": {"source": "manual"}}, "x")
 
 
@@ -838,7 +838,7 @@ def test_dataset_reader_on_hand_made_dataset(tmp_path):
         np.testing.assert_allclose(s.xyz[e["valid"]], e["xyz"][e["valid"]], atol=1e-5)
         assert (s.xyz[~e["valid"]] == 0).all()
         assert len(s.boxes) == len(e["boxes"])
-        for a, b in zip(s.boxes, e["boxes"]):
+        for a, b in zip(s.boxes, e["boxes"], strict=True):
             assert a.cls == b.cls
             assert np.allclose([a.x0, a.y0, a.x1, a.y1], [b.x0, b.y0, b.x1, b.y1], atol=1e-5)
 
@@ -868,10 +868,10 @@ def test_dataset_reader_wrong_columns(tmp_path):
     root = tmp_path / "ds"
     _hand_dataset(root)
     _rewrite_csv(root, lambda rows: [[c for i, c in enumerate(r) if i != 6] for r in rows])  # no xyz_pixels
-    with pytest.raises(InputError, match="samples.csv.*columns"):
+    with pytest.raises(InputError, match=r"samples\.csv.*columns"):
         Dataset(root)
     (root / "samples.csv").unlink()
-    with pytest.raises(InputError, match="samples.csv"):
+    with pytest.raises(InputError, match=r"samples\.csv"):
         Dataset(root)
 
 
@@ -903,7 +903,7 @@ def test_dataset_reader_bad_number(tmp_path):
         return rows
 
     _rewrite_csv(root, edit)
-    with pytest.raises(InputError, match="samples.csv:3"):
+    with pytest.raises(InputError, match=r"samples\.csv:3"):
         Dataset(root)
 
 
@@ -911,7 +911,7 @@ def test_dataset_reader_empty_meta(tmp_path):
     root = tmp_path / "ds"
     _hand_dataset(root)
     (root / "dataset.yaml").write_text("")
-    with pytest.raises(InputError, match="dataset.yaml"):
+    with pytest.raises(InputError, match=r"dataset\.yaml"):
         Dataset(root)
 
 

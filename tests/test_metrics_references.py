@@ -10,8 +10,8 @@ import pytest
 from fusion_train.metrics import COCO_IOUS, match, summary
 
 pycocotools = pytest.importorskip("pycocotools")
-from pycocotools.coco import COCO
-from pycocotools.cocoeval import COCOeval
+COCO = pytest.importorskip("pycocotools.coco").COCO
+COCOeval = pytest.importorskip("pycocotools.cocoeval").COCOeval
 
 
 def random_case(seed: int, classes: int = 3, images: int = 30, crowded: bool = False, ignored: bool = False):
@@ -49,8 +49,8 @@ def pycoco(dets, gts, igns, classes: int) -> np.ndarray:
     """pycocotools' precision array (T, R, K) for area 'all', maxDets 100 (ignored boxes as crowd regions)."""
     images = [{"id": i + 1, "width": 800, "height": 800} for i in range(len(gts))]
     anns, k = [], 1
-    for i, (g, ign) in enumerate(zip(gts, igns)):
-        for (c, x0, y0, x1, y1), flag in zip(g, ign):
+    for i, (g, ign) in enumerate(zip(gts, igns, strict=True)):
+        for (c, x0, y0, x1, y1), flag in zip(g, ign, strict=True):
             anns.append({"id": k, "image_id": i + 1, "category_id": int(c) + 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": (x1 - x0) * (y1 - y0), "iscrowd": int(flag)})
             k += 1
@@ -114,7 +114,8 @@ def brute_curve(dets, gts, igns, cls, thr=0.5):
     flat.sort(key=lambda r: -r[0])
     taken = {}
     flags = []
-    n_truth = sum(1 for g, ig in zip(gts, igns) for row, f in zip(g, ig) if row[0] == cls and not f)
+    n_truth = sum(1 for g, ig in zip(gts, igns, strict=True) for row, f in zip(g, ig, strict=True)
+                  if row[0] == cls and not f)
     for _, i, box in flat:
         best, best_iou = None, 0.0
         for j, row in enumerate(gts[i]):
@@ -157,7 +158,7 @@ def brute_all_point(rec, prec):
 def brute_voc11(rec, prec):
     total = 0.0
     for t in [i / 10 for i in range(11)]:
-        ps = [p for r, p in zip(rec, prec) if r >= t - 1e-12]
+        ps = [p for r, p in zip(rec, prec, strict=True) if r >= t - 1e-12]
         total += max(ps) if ps else 0.0
     return total / 11
 
