@@ -15,16 +15,21 @@ confident false positives rank above another's true positives.
 
 from __future__ import annotations
 
-ROWS: dict[str, tuple[str, ...]] = {
-    "GL": ("GL",),
-    "LL": ("LL",),
-    "CD": ("CD",),
-    "SUM": ("GL", "LL", "CD"),
-    "GL-D+SUM": ("GL", "LL", "CD", "GL-D"),
+from collections.abc import Set
+
+from fusion_data.subsets import SUBSETS, Subset
+
+#: The lighting subsets, which hold the target (GL-D holds only the distractor).
+_LIGHTING: tuple[Subset, ...] = tuple(s for s in SUBSETS if s != "GL-D")
+
+ROWS: dict[str, tuple[Subset, ...]] = {
+    **{s: (s,) for s in _LIGHTING},
+    "SUM": _LIGHTING,
+    "GL-D+SUM": SUBSETS,
 }
 
 
-def rows_for(present: set[str]) -> dict[str, tuple[str, ...]]:
+def rows_for(present: Set[str]) -> dict[str, tuple[Subset, ...]]:
     """The rows computable from the subsets present: a row is there only when every subset it pools is (a
     SUM of GL alone would stand under a pooled row's name next to real ones)."""
     return {name: subsets for name, subsets in ROWS.items() if all(s in present for s in subsets)}

@@ -112,11 +112,6 @@ def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xyz, valid
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write a file under a temporary name, then rename (:func:`fusion_data.files.atomic_write`)."""
-    atomic_write(path, data)
-
-
 def write_png(path: Path, image: np.ndarray) -> None:
     """An image (uint8 BGR or uint16) as PNG, atomically.
 
