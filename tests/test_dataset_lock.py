@@ -59,6 +59,7 @@ def test_a_build_refuses_a_folder_another_build_holds(recording, tmp_path):
     assert build_dataset(entries, RIG, FAST, out).samples > 0
 
 
+@pytest.mark.slow
 def test_a_second_build_started_while_one_runs_is_refused(recording, tmp_path):
     recs = [recording(duration_s=3.0, seed=1).path, recording(duration_s=3.0, seed=5, flight="circle").path]
     out = tmp_path / "ds"
