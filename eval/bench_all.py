@@ -87,7 +87,8 @@ def run_all(names: Sequence[str], as_json: bool = False,
                 raise StateError(f"bench {name} failed: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
             collected[name] = json.loads(r.stdout)
             continue
-        echo(f"\n## fusion bench {name} {options_text(BENCH_ALL[name])}\n")
+        title = f"fusion bench {name} {options_text(BENCH_ALL[name])}".rstrip()
+        echo(f"\n## {title}\n")
         if subprocess.run(cmd, check=False).returncode:
             raise StateError(f"bench {name} failed")
     return collected if as_json else None
