@@ -1,8 +1,8 @@
 """One writer per dataset folder: an exclusive lock on ``OUT/.build/lock``, held for the whole build.
 
-The lock is ``flock`` on the lock file, taken without waiting: a second build
-of the same folder stops at once, naming the process that holds it (its pid
-is written in the file). The kernel drops the lock when every process holding
+The lock is ``flock`` on the lock file, taken without waiting for its holder:
+a second build of the same folder stops at once, naming the process that
+holds it (its pid is written in the file). The kernel drops the lock when every process holding
 it has ended, however it ended, so a killed build never leaves the folder
 locked; worker processes forked by the build hold it with their parent, so a
 folder stays locked while any of them could still write.
@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import os
+import time
 from pathlib import Path
 from types import TracebackType
 
@@ -58,6 +59,23 @@ def check_not_locked(out: Path) -> None:
         os.close(fd)  # closing drops a lock this check took
 
 
+def _take(fd: int, tries: int = 20) -> None:
+    """Lock ``fd`` exclusively without waiting for a holder: a build holds the lock for its whole run, while
+    :func:`check_not_locked` of another process holds it for a moment, so a few quick retries tell them apart.
+
+    Raises:
+        BlockingIOError: another process holds the lock.
+    """
+    for attempt in range(tries):
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            if attempt == tries - 1:
+                raise
+            time.sleep(0.01)
+
+
 class BuildLock:
     """The folder's lock, held from ``__enter__`` to ``__exit__`` (which removes the lock file).
 
@@ -78,7 +96,7 @@ class BuildLock:
         except OSError as err:
             raise fs_error(self.path, err, "cannot create the build lock") from err
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _take(fd)
         except BlockingIOError as err:
             busy = _busy(self.out, fd)
             os.close(fd)

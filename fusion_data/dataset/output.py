@@ -72,8 +72,11 @@ def decide(out: Path, fingerprint: str, resume: bool, overwrite: bool, locked: b
     """
     if not locked:
         check_not_locked(out)
-    if not out.exists() or _is_empty(out):
-        return Plan.FRESH
+    try:
+        if not out.exists() or _is_empty(out):
+            return Plan.FRESH
+    except OSError as err:
+        raise fs_error(out, err, "cannot read the dataset folder") from err
     state, finished = _state_path(out), out / "dataset.yaml"
     if overwrite:
         if not (finished.is_file() or state.is_file()):
