@@ -1,6 +1,6 @@
 """Decoding, the Gaussian score and NMS, against hand computations and brute-force references.
 
-DESIGN.md section 4: sigmoid on mu_x, mu_y, the sigmas, objectness and classes;
+The rules: sigmoid on mu_x, mu_y, the sigmas, objectness and classes;
 exp on mu_w, mu_h times the anchor; score = obj * p_class * (1 - mean(sigma));
 NMS per class.
 """

@@ -1,4 +1,4 @@
-"""The Gaussian YOLOv3 loss against hand computations (DESIGN.md section 4, the loss.py docstring).
+"""The Gaussian YOLOv3 loss against hand computations (the loss.py docstring).
 
 Raw head outputs are built by hand: zero tensors of shape (B, 3 (9 + C), H, W)
 for strides 32, 16, 8, with chosen logits at the responsible cell and anchor.
@@ -24,7 +24,7 @@ from fusion_train.config import REFERENCE_ANCHORS, LossConfig
 from fusion_train.loss import GaussianYoloLoss, gaussian_nll, giou
 
 ANCHORS = [tuple(map(float, a)) for a in REFERENCE_ANCHORS]
-# DESIGN.md: masks 6-8 at stride 32, 3-5 at 16, 0-2 at 8
+# masks 6-8 at stride 32, 3-5 at 16, 0-2 at 8
 HEADS = [(32, (6, 7, 8)), (16, (3, 4, 5)), (8, (0, 1, 2))]
 TINY = -10.0  # log-size logit of the boxes that must not overlap anything
 

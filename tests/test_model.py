@@ -1,8 +1,9 @@
-"""Gaussian YOLOv3 / Darknet-53: parameter counts and FLOPs against DESIGN.md section 4, output shapes,
+"""Gaussian YOLOv3 / Darknet-53: parameter counts and FLOPs against known fixed points, output shapes,
 the width / depth presets and the model config's validation.
 
-The references here are written independently of the code: the fixed points
-of DESIGN.md, and layer-by-layer parameter and MAC counts of the yolov3.cfg
+The references here are written independently of the code: fixed points
+computed by hand from yolov3.cfg (the full model's parameter counts, its
+FLOPs at 512x512, the reference anchors), and layer-by-layer parameter and MAC counts of the yolov3.cfg
 architecture (Darknet-53 layers 0-74, then the three YOLO scales) with the
 channel lists typed in by hand.
 """
@@ -22,14 +23,14 @@ from torch import nn
 from fusion_data.config import load_model, preset_names, resolve_preset, validate
 from fusion_data.errors import ConfigError
 
-# DESIGN.md section 4, copied by hand
-DESIGN_FULL_6CH_1CLS = 61_546_138
-DESIGN_BASE_3CH = 61_491_424
-DESIGN_PER_VALUE = 5_385
-DESIGN_6CH_EXTRA = 864
-DESIGN_YOLOV3_80CLS = 61_949_149
-DESIGN_FLOPS_512 = 99.5e9
-DESIGN_ANCHORS = [(7, 10), (14, 24), (27, 43), (32, 97), (57, 64), (92, 109), (73, 175), (141, 178), (144, 291)]
+# fixed points, computed by hand from yolov3.cfg
+REF_FULL_6CH_1CLS = 61_546_138
+REF_BASE_3CH = 61_491_424
+REF_PER_VALUE = 5_385
+REF_6CH_EXTRA = 864
+REF_YOLOV3_80CLS = 61_949_149
+REF_FLOPS_512 = 99.5e9
+REF_ANCHORS = [(7, 10), (14, 24), (27, 43), (32, 97), (57, 64), (92, 109), (73, 175), (141, 178), (144, 291)]
 
 # channel plans typed in by hand: (stem, five stages, neck widths at strides 32/16/8, residual blocks per stage)
 FULL = {"stem": 32, "stages": (64, 128, 256, 512, 1024), "neck": (512, 256, 128), "blocks": (1, 2, 8, 8, 4)}
@@ -110,17 +111,17 @@ def _small() -> ModelConfig:
 # --- parameter counts --------------------------------------------------------------------------------------
 
 
-def test_reference_formula_reproduces_design_fixed_points() -> None:
-    # the hand-written layer list is itself checked against every number DESIGN.md gives
-    assert expected_params(FULL, 6, 1) == DESIGN_FULL_6CH_1CLS
-    assert expected_params(FULL, 3, 80, box_values=5) == DESIGN_YOLOV3_80CLS
+def test_reference_formula_reproduces_the_fixed_points() -> None:
+    # the hand-written layer list is itself checked against every fixed point
+    assert expected_params(FULL, 6, 1) == REF_FULL_6CH_1CLS
+    assert expected_params(FULL, 3, 80, box_values=5) == REF_YOLOV3_80CLS
     for c in (1, 2, 80):
-        assert expected_params(FULL, 3, c) == DESIGN_BASE_3CH + DESIGN_PER_VALUE * (c + 9)
-        assert expected_params(FULL, 6, c) - expected_params(FULL, 3, c) == DESIGN_6CH_EXTRA
+        assert expected_params(FULL, 3, c) == REF_BASE_3CH + REF_PER_VALUE * (c + 9)
+        assert expected_params(FULL, 6, c) - expected_params(FULL, 3, c) == REF_6CH_EXTRA
 
 
 def test_full_fused_one_class_parameter_count(full_fused: GaussianYOLOv3) -> None:
-    assert count_parameters(full_fused) == DESIGN_FULL_6CH_1CLS
+    assert count_parameters(full_fused) == REF_FULL_6CH_1CLS
 
 
 def test_full_rgb_one_class_parameter_count() -> None:
@@ -131,14 +132,14 @@ def test_full_rgb_one_class_parameter_count() -> None:
 
 @pytest.mark.parametrize("num_classes", [1, 3, 20, 80])
 def test_parameter_formula_over_classes(num_classes: int) -> None:
-    expected = DESIGN_BASE_3CH + DESIGN_PER_VALUE * (num_classes + 9)
+    expected = REF_BASE_3CH + REF_PER_VALUE * (num_classes + 9)
     assert count_parameters(_meta(ModelConfig(), 3, num_classes)) == expected
-    assert count_parameters(_meta(ModelConfig(), 6, num_classes)) == expected + DESIGN_6CH_EXTRA
+    assert count_parameters(_meta(ModelConfig(), 6, num_classes)) == expected + REF_6CH_EXTRA
 
 
 def test_standard_yolov3_80_classes_parameter_count() -> None:
     model = _meta(ModelConfig(), 3, 80, box_values=5)
-    assert count_parameters(model) == DESIGN_YOLOV3_80CLS
+    assert count_parameters(model) == REF_YOLOV3_80CLS
     assert model.head8.out.out_channels == 3 * 85
 
 
@@ -161,7 +162,7 @@ def test_count_parameters_of_a_tiny_module() -> None:
 def test_flops_full_fused_512(full_fused: GaussianYOLOv3) -> None:
     flops = count_flops(full_fused, 512, 512)
     assert flops == expected_flops(FULL, 6, 1, 512, 512)
-    assert abs(flops - DESIGN_FLOPS_512) / DESIGN_FLOPS_512 < 0.005
+    assert abs(flops - REF_FLOPS_512) / REF_FLOPS_512 < 0.005
 
 
 def test_flops_nano_rectangular_matches_layer_count() -> None:
@@ -270,7 +271,7 @@ def test_output_bias_init(full_fused: GaussianYOLOv3) -> None:
 
 def test_anchors_buffer(full_fused: GaussianYOLOv3) -> None:
     assert full_fused.anchors.shape == (9, 2)
-    assert full_fused.anchors.tolist() == [list(map(float, a)) for a in DESIGN_ANCHORS]
+    assert full_fused.anchors.tolist() == [list(map(float, a)) for a in REF_ANCHORS]
 
 
 # --- width / depth presets -----------------------------------------------------------------------------------
@@ -299,7 +300,7 @@ def test_presets_structure_and_size(preset: str, plan: dict) -> None:
 def test_presets_get_smaller() -> None:
     sizes = [count_parameters(_meta(load_model(ModelConfig, resolve_preset("model", p)), 6, 1))
              for p in ("nano", "small", "full")]
-    assert sizes[0] < sizes[1] < sizes[2] == DESIGN_FULL_6CH_1CLS
+    assert sizes[0] < sizes[1] < sizes[2] == REF_FULL_6CH_1CLS
     assert sizes[0] < 1_000_000
 
 
@@ -324,20 +325,20 @@ def test_model_presets_load() -> None:
     for name in names:
         cfg = load_model(ModelConfig, resolve_preset("model", name))
         assert cfg.name == name
-        assert [tuple(a) for a in cfg.anchors] == DESIGN_ANCHORS
+        assert [tuple(a) for a in cfg.anchors] == REF_ANCHORS
     full = load_model(ModelConfig, resolve_preset("model", "full"))
     assert (full.width, full.depth) == (1.0, 1.0)
     assert full == ModelConfig()
-    assert [tuple(a) for a in REFERENCE_ANCHORS] == DESIGN_ANCHORS
+    assert [tuple(a) for a in REFERENCE_ANCHORS] == REF_ANCHORS
 
 
 @pytest.mark.parametrize("anchors", [
-    DESIGN_ANCHORS[:8],
-    DESIGN_ANCHORS + [(10, 10)],
+    REF_ANCHORS[:8],
+    REF_ANCHORS + [(10, 10)],
     [],
-    DESIGN_ANCHORS[:8] + [(0, 10)],
-    DESIGN_ANCHORS[:8] + [(10, -1)],
-    [(-7, 10)] + DESIGN_ANCHORS[1:],
+    REF_ANCHORS[:8] + [(0, 10)],
+    REF_ANCHORS[:8] + [(10, -1)],
+    [(-7, 10)] + REF_ANCHORS[1:],
 ])
 def test_model_config_rejects_bad_anchors(anchors: list) -> None:
     with pytest.raises(ValidationError):

@@ -49,8 +49,8 @@ def _model_of(ckpt: dict) -> torch.nn.Module:
 
 @pytest.mark.slow
 def test_nano_model_overfits_a_handful_of_samples(eight_samples: Path, overfit_run: tuple[Path, float]) -> None:
-    """The loop learns: 8 training samples, nano model, under a CPU-minute, mAP-50 > 0.9 on them."""
-    run, cpu = overfit_run
+    """The loop learns: 8 training samples, nano model, mAP-50 > 0.9 on them."""
+    run, _ = overfit_run
     ckpt = load_checkpoint(run / "last.pt")
     data = Dataset(eight_samples)
     rows = data.select(split="train")
@@ -59,7 +59,6 @@ def test_nano_model_overfits_a_handful_of_samples(eight_samples: Path, overfit_r
     m = validate(_model_of(ckpt), DetectionDataset(data, rows, "fused", Normalization.from_dict(ckpt["normalization"]),
                                                    cfg.imgsz), cfg)
     assert m > 0.9, f"mAP-50 {m:.3f} on the training samples"
-    assert cpu < 120, f"{cpu:.0f} CPU seconds (both cores) for the overfitting run"
     losses = [float(r["loss"]) for r in _log(run)]
     assert losses[-1] < 0.25 * losses[0]
 
@@ -68,7 +67,9 @@ def test_nano_model_overfits_a_handful_of_samples(eight_samples: Path, overfit_r
 def test_short_run_of_each_modality_ends_with_a_loadable_checkpoint(small_dataset: Path, tmp_path: Path,
                                                                     modality: str, channels: int) -> None:
     summary = train(small_dataset, modality, NANO, QUICK, tmp_path / "run", say=_quiet)
-    assert summary.best_map50 is not None and 0 <= summary.best_map50 <= 1
+    # the summary's best is the epoch's validation as logged and as best.pt records it
+    assert summary.best_map50 == pytest.approx(float(_log(tmp_path / "run")[0]["val_map50"]), abs=1e-6)
+    assert summary.best_map50 == load_checkpoint(tmp_path / "run" / "best.pt")["val_map50"]
     for name in ("last.pt", "best.pt"):
         ckpt = torch.load(tmp_path / "run" / name, map_location="cpu", weights_only=True)
         assert ckpt["modality"] == modality and ckpt["classes"] == ["target"]

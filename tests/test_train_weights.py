@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from fusion_train.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from fusion_train.checkpoint import load_checkpoint, save_checkpoint
 from fusion_train.config import ModelConfig
 from fusion_train.data import Normalization
 from fusion_train.model import build_model
+from fusion_train.rng import rng_state, set_rng_state
 from fusion_train.weights import darknet_layers, is_darknet_file, load_darknet_weights, load_shared_weights
 
 from fusion_data.errors import InputError
@@ -329,7 +330,7 @@ def payload() -> dict:
     model = nano("fused")
     return {"model": NANO.model_dump(mode="json"), "modality": "fused", "channels": ["R", "G", "B", "X", "Y", "Z"],
             "classes": ["uav"], "normalization": Normalization(xyz_scale=(10.0, 3.0, 1.5)).to_dict(),
-            "anchors": [[7.0, 10.0]] * 9, "imgsz": [64, 64], "state_dict": model.state_dict(), "epoch": 3,
+            "anchors": [[float(w), float(h)] for w, h in NANO.anchors], "imgsz": [64, 64], "state_dict": model.state_dict(), "epoch": 3,
             "rng": rng_state(), "nested": {"a": {"b": [1, 2.5, "x", None, True], "t": torch.arange(4)},
                                            "empty": {}}, "best": None}
 
@@ -445,7 +446,7 @@ def test_failed_save_keeps_the_old_file(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputError, match="last.pt: cannot write the checkpoint: disk full"):
         save_checkpoint(path, {**payload(), "epoch": 2})
     monkeypatch.undo()
     assert path.read_bytes() == old

@@ -135,7 +135,7 @@ def mosaic(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], out_wh: tup
     xyz = np.zeros((h, w, 3), samples[0][1].dtype)
     all_boxes = []
     cells = [(0, 0, cx, cy), (cx, 0, w, cy), (0, cy, cx, h), (cx, cy, w, h)]
-    for (sb, sx, boxes), (x0, y0, x1, y1) in zip(samples, cells):
+    for (sb, sx, boxes), (x0, y0, x1, y1) in zip(samples, cells, strict=True):
         cw, ch = x1 - x0, y1 - y0
         if cw < 1 or ch < 1:
             continue

@@ -1,10 +1,12 @@
 """Model and training configs (YAML presets in configs/model and configs/train, validated by pydantic).
 
-A model config says which member of the Gaussian YOLOv3 family to build: width
-and depth multipliers over Darknet-53 and the YOLOv3 neck (1.0 and 1.0 is the
-paper's full model), and the nine anchors in input pixels. The input channels
-and the class count are not part of it: they come from the modality and the
-dataset, and are stored next to it in every checkpoint.
+A model config says which detector to build: its ``architecture`` (an entry
+of :mod:`fusion_train.detectors`, Gaussian YOLOv3 by default) and the member
+of that family: width and depth multipliers over Darknet-53 and the YOLOv3
+neck (1.0 and 1.0 is the paper's full model), and the anchors in input pixels
+(nine for Gaussian YOLOv3; the architecture checks the count). The input
+channels and the class count are not part of it: they come from the modality
+and the dataset, and are stored next to it in every checkpoint.
 
 A training config holds everything else that shapes a run: input size, batch,
 optimizer, schedule, loss options, augmentations and validation thresholds.
@@ -28,23 +30,33 @@ Modality = Literal["fused", "rgb", "xyz"]
 
 
 class ModelConfig(StrictModel):
-    """One member of the Gaussian YOLOv3 / Darknet-53 family."""
+    """One member of a detector family (by default Gaussian YOLOv3 / Darknet-53)."""
 
+    architecture: str = Field("gaussian-yolov3", description="The detector (an entry of fusion_train.detectors); "
+                              "configs and checkpoints without it are Gaussian YOLOv3.")
     name: str = "full"
     width: float = Field(1.0, gt=0, le=2, description="Channel multiplier (1.0: Darknet-53's 32..1024).")
     depth: float = Field(1.0, gt=0, le=2, description="Residual-block multiplier (1.0: stages of 1, 2, 8, 8, 4).")
-    anchors: list[tuple[float, float]] = Field(default_factory=lambda: [tuple(a) for a in REFERENCE_ANCHORS],
-                                               description="Nine (w, h) in input pixels, smallest first; masks "
-                                               "6-8 go to stride 32, 3-5 to 16, 0-2 to 8.")
+    anchors: list[tuple[float, float]] = Field(default_factory=lambda: [(float(w), float(h))
+                                                                        for w, h in REFERENCE_ANCHORS],
+                                               description="(w, h) in input pixels, smallest first; Gaussian "
+                                               "YOLOv3 takes nine: masks 6-8 go to stride 32, 3-5 to 16, 0-2 to 8.")
 
     @field_validator("anchors")
     @classmethod
-    def _nine_positive(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
-        if len(v) != 9:
-            raise ValueError(f"nine anchors expected (three per output scale), got {len(v)}")
+    def _positive(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
         if any(w <= 0 or h <= 0 for w, h in v):
             raise ValueError("anchor sizes must be positive")
         return v
+
+    @model_validator(mode="after")
+    def _fits_the_architecture(self) -> ModelConfig:
+        from fusion_train.detectors import architectures, get_detector  # the registry imports this module
+
+        if self.architecture not in architectures():
+            raise ValueError(f"architecture {self.architecture!r}: expected one of {', '.join(architectures())}")
+        get_detector(self.architecture).check_config(self)
+        return self
 
 
 class LossConfig(StrictModel):

@@ -81,7 +81,7 @@ class Darknet53(nn.Module):
         self.channels = tuple(channels)
         ins = [stem, *channels[:-1]]
         self.stages = nn.ModuleList(Stage(ci, co, scale_depth(n, depth)) for ci, co, n in
-                                    zip(ins, channels, STAGE_BLOCKS))
+                                    zip(ins, channels, STAGE_BLOCKS, strict=True))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         x = self.stem(x)

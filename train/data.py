@@ -1,4 +1,4 @@
-"""Training and evaluation data from an RGBXYZ dataset folder (DESIGN.md section 6), as torch tensors.
+"""Training and evaluation data from an RGBXYZ dataset folder (format version 1), as torch tensors.
 
 Reads only the documented format (through :class:`fusion_data.dataset.reader.Dataset`),
 so any dataset in that format trains, however it was made.
@@ -56,9 +56,29 @@ class Normalization:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> Normalization:
-        """Inverse of :meth:`to_dict`."""
-        return cls(float(d["rgb_scale"]), tuple(float(v) for v in d["xyz_scale"]), float(d["rgb_pad"]),
+    def from_dict(cls, d: object) -> Normalization:
+        """Inverse of :meth:`to_dict`.
+
+        Raises:
+            ValueError: not such a block: a key missing, a value not a finite number, a scale not positive,
+                ``xyz_scale`` not three values (the message says which).
+        """
+        if not isinstance(d, dict):
+            raise ValueError(f"expected a mapping, got {type(d).__name__}")
+        missing = [k for k in ("rgb_scale", "xyz_scale", "rgb_pad", "xyz_pad") if k not in d]
+        if missing:
+            raise ValueError(f"lacks {', '.join(missing)}")
+        xyz = d["xyz_scale"]
+        if not isinstance(xyz, (list, tuple)) or len(xyz) != 3:
+            raise ValueError(f"xyz_scale {xyz!r}: expected three scales")
+        values = {"rgb_scale": d["rgb_scale"], "xyz_scale x": xyz[0], "xyz_scale y": xyz[1], "xyz_scale z": xyz[2],
+                  "rgb_pad": d["rgb_pad"], "xyz_pad": d["xyz_pad"]}
+        for key, v in values.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{key} {v!r}: expected a finite number")
+            if "scale" in key and v <= 0:
+                raise ValueError(f"{key} {v!r}: a scale must be positive")
+        return cls(float(d["rgb_scale"]), (float(xyz[0]), float(xyz[1]), float(xyz[2])), float(d["rgb_pad"]),
                    float(d["xyz_pad"]))
 
 

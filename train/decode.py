@@ -39,7 +39,7 @@ def decode(outputs: tuple[torch.Tensor, ...], anchors: torch.Tensor, num_classes
     rows = []
     if anchors.device != outputs[0].device:  # decided while tracing, so a traced graph holds no device
         anchors = anchors.to(outputs[0].device)
-    for raw, mask, stride in zip(outputs, MASKS, STRIDES):
+    for raw, mask, stride in zip(outputs, MASKS, STRIDES, strict=True):
         p = split_head(raw.float(), num_classes)
         # cell indices and anchors built from the input tensor, not from device or size constants, so a
         # traced (TorchScript) or exported graph runs on any device and at any input size

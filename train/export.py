@@ -2,37 +2,36 @@
 
 Outputs of the exported graph, in order:
 
-- ``detections`` (B, N, 9 + C), unless ``raw_only``: every anchor and cell
-  decoded as :func:`fusion_train.decode.decode` does (``cx, cy, w, h`` in
-  input pixels, the four sigmas, objectness, class probabilities). The
-  Gaussian score and NMS stay outside the graph (as ``postprocess`` does
-  them): per-class greedy NMS and darknet's one-detection-per-class rule have
-  no faithful ONNX operator, and keeping them outside leaves the threshold a
-  choice of the consumer (0.005 for mAP, higher for a drone's tracker).
-- ``head32``, ``head16``, ``head8``: the raw head outputs (B, 3 (9 + C), H/s, W/s).
+- ``detections`` (B, N, 9 + C), unless ``raw_only``: every prediction
+  decoded by the checkpoint's architecture into the one decoded layout
+  (:mod:`fusion_train.detectors.base`: ``cx, cy, w, h`` in input pixels,
+  the four sigmas, objectness, class probabilities). The Gaussian score and
+  NMS stay outside the graph (as ``postprocess`` does them): per-class greedy
+  NMS and darknet's one-detection-per-class rule have no faithful ONNX
+  operator, and keeping them outside leaves the threshold a choice of the
+  consumer (0.005 for mAP, higher for a drone's tracker). Its last dimension
+  is declared as the fixed 9 + C.
+- the raw outputs of the architecture (Gaussian YOLOv3: ``head32``,
+  ``head16``, ``head8``, each (B, 3 (9 + C), H/s, W/s)).
 
 Input ``images`` (B, C, H, W) float32 (float16 with ``half``), normalised as
 the checkpoint's ``normalization`` says; batch is dynamic, and height and
 width too with ``dynamic``.
 
 Metadata (ONNX ``metadata_props``, TorchScript ``_extra_files["fusion.json"]``):
-format and version, class names, modality, channels, input size,
-normalisation, anchors, strides, output layout, opset.
+format and version, architecture, class names, modality, channels, input
+size, normalisation, anchors, strides, output names and shapes, opset.
 
 ONNX uses PyTorch's TorchScript-based exporter, which writes the opset asked
 for; the dynamo exporter may silently write another (it stays at 18). The
 file's declared opset is checked after export, ``onnx.checker`` runs, and
 onnxruntime is compared with PyTorch on a random input: an export that
-misses the tolerance is an error and nothing is written. The raw heads must
-agree to 1e-4 (TorchScript 1e-5); the decoded output, whose sizes in pixels
-are exp() of the heads, to 1e-4 plus 1e-6 of the value; ``half`` models to
-5e-2 plus 1 % (against float16 PyTorch; the difference to the float32
-checkpoint is reported too).
+misses the tolerance is an error and nothing is written (see
+:func:`parity_tolerance` for the tolerances and their derivation).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import warnings
@@ -41,37 +40,40 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fusion_train.checkpoint import load_checkpoint
-from fusion_train.config import MODALITY_CHANNELS, ModelConfig
-from fusion_train.decode import DETECTION_COLUMNS, decode
-from fusion_train.model import STRIDES, GaussianYOLOv3, build_model
+from fusion_train.checkpoint import Checkpoint, read_checkpoint
+from fusion_train.decode import DETECTION_COLUMNS
+from fusion_train.detectors import DEFAULT_ARCHITECTURE, architectures, detector_of, get_detector
+from fusion_train.detectors.base import DECODED_COLUMNS, Detector
 from torch import nn
 
 from fusion_data.errors import ConfigError, InputError, StateError
+from fusion_data.files import check_out_file, fs_error, sha256_file, temp_path
 
 EXPORT_FORMAT = "fusion-export"
 EXPORT_VERSION = 1
+#: Parity tolerance of the raw outputs, relative to their scale (see :func:`parity_tolerance`).
 TOLERANCE = {"onnx": 1e-4, "torchscript": 1e-5}
 HALF_TOLERANCE = 5e-2
 HALF_RTOL = 1e-2
-DECODED_RTOL = 1e-6
 #: Opsets the TorchScript-based exporter writes (11: CumSum, used by the decoding's cell grid).
 MIN_OPSET, MAX_OPSET = 11, 23
-DECODED_COLUMNS = ("cx", "cy", "w", "h", "sigma_x", "sigma_y", "sigma_w", "sigma_h", "objectness")
+SUFFIXES = {"onnx": ".onnx", "torchscript": ".torchscript"}
 
 
 class ExportedDetector(nn.Module):
-    """The detector with its decoding in the graph; returns (detections, head32, head16, head8) or the heads."""
+    """The detector with its decoding in the graph; returns (detections, *raw outputs) or the raw outputs."""
 
-    def __init__(self, model: GaussianYOLOv3, raw_only: bool = False) -> None:
+    def __init__(self, model: nn.Module, raw_only: bool = False) -> None:
         super().__init__()
         self.model, self.raw_only = model, raw_only
+        self.detector = detector_of(model)
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        heads = self.model(images)
+        outputs = self.model(images)
         if self.raw_only:
-            return heads
-        return (decode(heads, self.model.anchors, self.model.num_classes).to(images.dtype), *heads)
+            return tuple(outputs)
+        decoded = self.detector.decode(outputs, self.model.anchors, self.model.num_classes)
+        return (decoded.to(images.dtype), *outputs)
 
 
 @dataclass
@@ -81,32 +83,54 @@ class ExportSummary:
     path: Path
     format: str
     max_abs_diff: float
-    tolerance: float
-    rtol: float
+    tolerance: float  # the absolute tolerance of the raw outputs (and of every decoded value)
+    rtol: float  # the relative part: decoded sizes (every value with half)
     fp32_diff: float  # to the float32 checkpoint (equals max_abs_diff unless half)
     metadata: dict
 
 
-def model_from_checkpoint(ckpt: dict) -> GaussianYOLOv3:
-    """The eval-mode model of a checkpoint (its EMA weights when it kept them)."""
-    model = build_model(ModelConfig.model_validate(ckpt["model"]), ckpt["modality"], len(ckpt["classes"]))
-    model.load_state_dict(ckpt["ema"] if ckpt.get("ema") is not None else ckpt["state_dict"])
-    return model.eval()
+def model_from_checkpoint(ckpt: dict | Checkpoint, path: str | Path = "checkpoint") -> nn.Module:
+    """The eval-mode model of a checkpoint (its EMA weights when it kept them), on the CPU.
+
+    Raises:
+        InputError: the checkpoint's identity block is wrong or its weights do not fit it.
+    """
+    if isinstance(ckpt, dict):
+        from fusion_train.checkpoint import CheckpointMeta
+
+        ckpt = Checkpoint(Path(path), CheckpointMeta.from_checkpoint(ckpt, Path(path)), ckpt)
+    return ckpt.model()
 
 
-def metadata(ckpt: dict, imgsz: tuple[int, int], fmt: str, opset: int | None, dynamic: bool, raw_only: bool,
-             half: bool, source: Path) -> dict:
-    """Everything a consumer needs to run the exported model."""
-    classes = list(ckpt["classes"])
+def metadata(ckpt: Checkpoint, imgsz: tuple[int, int], fmt: str, opset: int | None, dynamic: bool,
+             raw_only: bool, half: bool) -> dict:
+    """Everything a consumer needs to run the exported model (output shapes are added once traced)."""
+    meta, detector = ckpt.meta, ckpt.meta.detector
+    classes = list(meta.classes)
     return {"format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "export": fmt, "opset": opset,
-            "classes": classes, "modality": ckpt["modality"], "channels": list(MODALITY_CHANNELS[ckpt["modality"]]),
-            "imgsz": list(imgsz), "dynamic_hw": dynamic, "normalization": ckpt["normalization"],
-            "anchors": [list(a) for a in ckpt["anchors"]], "strides": list(STRIDES), "dtype": "float16" if half
-            else "float32", "outputs": (["head32", "head16", "head8"] if raw_only
-                                        else ["detections", "head32", "head16", "head8"]),
+            "architecture": meta.architecture, "classes": classes, "modality": meta.modality,
+            "channels": list(meta.channels), "imgsz": list(imgsz), "dynamic_hw": dynamic,
+            "normalization": meta.normalization.to_dict(), "anchors": meta.anchors, "strides": list(detector.strides),
+            "dtype": "float16" if half else "float32",
+            "outputs": [*([] if raw_only else ["detections"]), *detector.raw_outputs],
             "detection_columns": [*DECODED_COLUMNS, *classes], "postprocess_columns": list(DETECTION_COLUMNS),
-            "model": ckpt["model"], "source": source.name,
-            "source_sha256": hashlib.sha256(source.read_bytes()).hexdigest()}
+            "model": meta.model.model_dump(mode="json"), "source": ckpt.path.name,
+            "source_sha256": sha256_file(ckpt.path)[0]}
+
+
+@dataclass(frozen=True)
+class _Request:
+    """A checked export request."""
+
+    ckpt: Checkpoint
+    fmt: str
+    path: Path
+    imgsz: tuple[int, int]
+    dynamic: bool
+    opset: int
+    half: bool
+    raw_only: bool
+    device: torch.device
 
 
 def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgsz: tuple[int, int] | None = None,
@@ -115,97 +139,154 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
     """Export a checkpoint; see the module docstring.
 
     Raises:
-        InputError: the checkpoint is unreadable.
-        ConfigError: an unknown format or opset, an input size not a multiple of 32, an output
-            path that is the checkpoint.
-        StateError: the exported model does not reproduce PyTorch within the tolerance, or the
-            exporter wrote another opset than asked.
+        InputError: the checkpoint is unreadable or inconsistent, or the file cannot be written (a full disk;
+            an existing file at ``out`` stays as it was).
+        ConfigError: an unknown format or opset, an input size not a multiple of 32, an output path that is
+            the checkpoint.
+        StateError: the output path is an existing folder; the exported model does not reproduce PyTorch
+            within the tolerance, or the exporter wrote another opset than asked.
     """
-    checkpoint = Path(checkpoint)
-    if fmt not in TOLERANCE:
-        raise ConfigError(f"--format {fmt!r}: expected onnx or torchscript")
-    ckpt = load_checkpoint(checkpoint)
-    size = tuple(imgsz) if imgsz is not None else tuple(ckpt.get("imgsz", (512, 512)))
-    if any(s < 32 or s % 32 for s in size):
-        raise ConfigError(f"--imgsz {size[0]}x{size[1]}: both sides must be positive multiples of 32")
-    suffix = {"onnx": ".onnx", "torchscript": ".torchscript"}[fmt]
-    path = Path(out) if out is not None else checkpoint.with_suffix(suffix)
-    if path.resolve() == checkpoint.resolve():
-        raise ConfigError(f"--out {path}: that is the checkpoint itself; choose another file")
-    if fmt == "onnx" and not MIN_OPSET <= opset <= MAX_OPSET:
-        raise ConfigError(f"--opset {opset}: this exporter writes opsets {MIN_OPSET} to {MAX_OPSET}")
-    dev = torch.device(device)
+    req = _request(Path(checkpoint), fmt, out, imgsz, dynamic, opset, half, raw_only, device)
     dtype = torch.float16 if half else torch.float32
-    model = model_from_checkpoint(ckpt).to(dev, dtype)
-    wrapper = ExportedDetector(model, raw_only).eval()
-    w, h = size
-    channels = len(MODALITY_CHANNELS[ckpt["modality"]])
-    gen = torch.Generator().manual_seed(0)
-    example = torch.rand(2, channels, h, w, generator=gen).to(dev, dtype)
-    meta = metadata(ckpt, size, fmt, opset if fmt == "onnx" else None, dynamic or fmt == "torchscript", raw_only,
-                    half, checkpoint)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    wrapper = ExportedDetector(req.ckpt.model().to(req.device, dtype), raw_only).eval()
+    w, h = req.imgsz
+    example = torch.rand(2, len(req.ckpt.meta.channels), h, w, generator=torch.Generator().manual_seed(0))
+    example = example.to(req.device, dtype)
+    meta = metadata(req.ckpt, req.imgsz, fmt, opset if fmt == "onnx" else None, dynamic or fmt == "torchscript",
+                    raw_only, half)
+    with torch.no_grad():
+        reference = [t.float().cpu().numpy() for t in wrapper(example)]
+        fp32 = reference
+        if half:  # how far float16 moves the outputs from the float32 checkpoint (reported, not bounded)
+            full = ExportedDetector(req.ckpt.model().to(req.device), raw_only).eval()
+            fp32 = [t.cpu().numpy() for t in full(example.float())]
+    meta["output_shapes"] = {n: ["batch", *r.shape[1:]] for n, r in zip(meta["outputs"], reference, strict=True)}
+    tmp = temp_path(req.path)
     try:
-        with torch.no_grad():
-            reference = [t.float().cpu().numpy() for t in wrapper(example)]
-            fp32 = reference
-            if half:  # how far float16 moves the outputs from the float32 checkpoint (reported, not bounded)
-                full = ExportedDetector(model_from_checkpoint(ckpt).to(dev), raw_only).eval()
-                fp32 = [t.cpu().numpy() for t in full(example.float())]
-        if fmt == "onnx":
-            _export_onnx(wrapper, example, tmp, opset, dynamic, meta)
-            outputs = _run_onnx(tmp, example.cpu().numpy())
-        else:
-            _export_torchscript(wrapper, example, tmp, meta)
-            outputs = _run_torchscript(tmp, example, dev)
-        diff = max(float(np.abs(a - b).max()) for a, b in zip(reference, outputs))
-        tol = HALF_TOLERANCE if half else TOLERANCE[fmt]
-        # The raw heads are held to the absolute tolerance. Decoded widths and heights are exp() of them
-        # times the anchor, in pixels, so their float32 rounding grows with their size: the decoded output
-        # may also differ by 1e-6 of its value (float16: 1 %, its 11 bits round a 100-pixel size to 1/16).
-        rtol = HALF_RTOL if half else DECODED_RTOL
-        for name, a, b in zip(meta["outputs"], reference, outputs):
-            allowed = tol + (rtol * np.abs(a) if name == "detections" or half else 0.0)
-            if not (np.abs(a - b) <= allowed).all():
-                raise StateError(f"{path}: the exported model's {name} differs from PyTorch by up to "
-                                 f"{float(np.abs(a - b).max()):.3g} (tolerance {tol:g}"
-                                 f"{f' + {rtol:g} x |value|' if name == 'detections' or half else ''}); "
-                                 "nothing written")
-        fp32_diff = max(float(np.abs(a - b).max()) for a, b in zip(fp32, outputs))
-        os.replace(tmp, path)
+        req.path.parent.mkdir(parents=True, exist_ok=True)
+        outputs = _write(req, wrapper, example, tmp, meta)
+        diff, tol, rtol = check_parity(req.path, meta["outputs"], reference, outputs, wrapper.detector, fmt, half)
+        os.replace(tmp, req.path)
+    except OSError as err:
+        raise fs_error(req.path, err, "cannot write the export") from err
     finally:
         tmp.unlink(missing_ok=True)
-    return ExportSummary(path, fmt, diff, tol, rtol, fp32_diff, meta)
+    fp32_diff = max(float(np.abs(a - b).max()) for a, b in zip(fp32, outputs, strict=True))
+    return ExportSummary(req.path, fmt, diff, tol, rtol, fp32_diff, meta)
 
 
-def _export_onnx(wrapper: nn.Module, example: torch.Tensor, path: Path, opset: int, dynamic: bool,
+def _request(checkpoint: Path, fmt: str, out: str | Path | None, imgsz: tuple[int, int] | None, dynamic: bool,
+             opset: int, half: bool, raw_only: bool, device: str) -> _Request:
+    """Check the options and the output path before the checkpoint is read; then read it."""
+    if fmt not in TOLERANCE:
+        raise ConfigError(f"--format {fmt!r}: expected onnx or torchscript")
+    if fmt == "onnx" and not MIN_OPSET <= opset <= MAX_OPSET:
+        raise ConfigError(f"--opset {opset}: this exporter writes opsets {MIN_OPSET} to {MAX_OPSET}")
+    if imgsz is not None and any(s < 32 or s % 32 for s in imgsz):
+        raise ConfigError(f"--imgsz {imgsz[0]}x{imgsz[1]}: both sides must be positive multiples of 32")
+    path = Path(out) if out is not None else checkpoint.with_suffix(SUFFIXES[fmt])
+    if path.resolve() == checkpoint.resolve():
+        raise ConfigError(f"--out {path}: that is the checkpoint itself; choose another file")
+    check_out_file(path, "export file")
+    ckpt = read_checkpoint(checkpoint)
+    size = (int(imgsz[0]), int(imgsz[1])) if imgsz is not None else ckpt.meta.imgsz
+    return _Request(ckpt, fmt, path, size, dynamic, opset, half, raw_only, torch.device(device))
+
+
+def _write(req: _Request, wrapper: ExportedDetector, example: torch.Tensor, tmp: Path, meta: dict) -> list[np.ndarray]:
+    """Export to ``tmp`` and run the file in its runtime on ``example``."""
+    if req.fmt == "onnx":
+        _export_onnx(wrapper, example, tmp, req.opset, req.dynamic, meta)
+        return _run_onnx(tmp, example.cpu().numpy())
+    _export_torchscript(wrapper, example, tmp, meta)
+    return _run_torchscript(tmp, example, req.device)
+
+
+def parity_tolerance(reference: list[np.ndarray], names: list[str], fmt: str, half: bool,
+                     detector: Detector) -> tuple[float, float, list[np.ndarray]]:
+    """The difference allowed to each value of each output: (absolute tolerance, relative part, per output).
+
+    Raw outputs. float32 rounding in a deep network grows with its activations, so the raw outputs are held
+    to ``TOLERANCE[fmt]`` of their scale: ``tol = TOLERANCE * max(1, largest |raw value|)`` (for the full
+    model at 512x512 with trained-scale activations, heads reach ~10 and PyTorch's own float32 differs from
+    float64 by ~1.5e-4, ~1.5e-5 of that scale).
+
+    Decoded output. Each value is a function of one raw value ``t``, so a raw difference of at most ``tol``
+    bounds it to first order (:meth:`Detector.decoded_tolerance`); for Gaussian YOLOv3: ``cx, cy =
+    (cell + sigmoid(t)) * stride`` move by at most ``stride / 4 * tol``; ``w, h = exp(t) * anchor`` by
+    ``|w| * tol`` (their relative error is the raw output's absolute error); sigmoid outputs by ``tol / 4``.
+
+    Half precision: 5e-2 plus 1 % of every value (float16's 11 bits round a 100-pixel size to 1/16).
+    """
+    raw = [r for n, r in zip(names, reference, strict=True) if n != "detections"]
+    if half:
+        return HALF_TOLERANCE, HALF_RTOL, [HALF_TOLERANCE + HALF_RTOL * np.abs(r) for r in reference]
+    tol = TOLERANCE[fmt] * max(1.0, *(float(np.abs(r).max()) for r in raw))
+    allowed = [detector.decoded_tolerance(r, tol) if n == "detections" else np.full_like(r, tol)
+               for n, r in zip(names, reference, strict=True)]
+    return tol, tol, allowed
+
+
+def check_parity(path: Path, names: list[str], reference: list[np.ndarray], outputs: list[np.ndarray],
+                 detector: Detector, fmt: str, half: bool) -> tuple[float, float, float]:
+    """(largest difference, tolerance, relative part) of an exported model against PyTorch.
+
+    Raises:
+        StateError: an output misses its tolerance (nothing is written).
+    """
+    tol, rtol, allowed = parity_tolerance(reference, names, fmt, half, detector)
+    for name, a, b, limit in zip(names, reference, outputs, allowed, strict=True):
+        if a.shape != b.shape:
+            raise StateError(f"{path}: the exported model's {name} has shape {b.shape}, PyTorch's {a.shape}; "
+                             "nothing written")
+        excess = np.abs(a - b) - limit
+        if not (excess <= 0).all():
+            worst = np.unravel_index(int(np.argmax(excess)), excess.shape)
+            raise StateError(f"{path}: the exported model's {name} differs from PyTorch by "
+                             f"{float(abs(a[worst] - b[worst])):.3g} at {tuple(int(i) for i in worst)} (value "
+                             f"{float(a[worst]):.4g}, allowed {float(limit[worst]):.3g}); nothing written")
+    return max(float(np.abs(a - b).max()) for a, b in zip(reference, outputs, strict=True)), tol, rtol
+
+
+def _export_onnx(wrapper: ExportedDetector, example: torch.Tensor, path: Path, opset: int, dynamic: bool,
                  meta: dict) -> None:
     import onnx
 
     names = meta["outputs"]
-    axes = {"images": {0: "batch", 2: "height", 3: "width"} if dynamic else {0: "batch"}}
-    for n in names:
-        axes[n] = {0: "batch", 1: "anchors"} if n == "detections" else (
-            {0: "batch", 2: f"{n}_h", 3: f"{n}_w"} if dynamic else {0: "batch"})
+    axes = {"images": {0: "batch", 2: "height", 3: "width"} if dynamic else {0: "batch"},
+            "detections": {0: "batch", 1: "anchors"}, **wrapper.detector.dynamic_axes(dynamic)}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript-based exporter announces its deprecation
         try:
             torch.onnx.export(wrapper, (example,), str(path), opset_version=opset, input_names=["images"],
-                              output_names=names, dynamic_axes=axes, dynamo=False, do_constant_folding=True)
+                              output_names=names, dynamic_axes={k: v for k, v in axes.items() if k in
+                                                                [*names, "images"]},
+                              dynamo=False, do_constant_folding=True)
         except RuntimeError as err:
             if "opset" in str(err).lower():
-                raise ConfigError(f"--opset {opset}: {str(err).strip().splitlines()[-1][:200]}") from None
+                raise ConfigError(f"--opset {opset}: {str(err).strip().splitlines()[-1][:200]}") from err
             raise
     proto = onnx.load(str(path))
     declared = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None)
     if declared != opset:
         raise StateError(f"the exporter wrote opset {declared}, not the {opset} asked for; nothing written")
+    _declare_fixed_dims(proto, meta["output_shapes"], axes)
     onnx.checker.check_model(proto)
     for key, value in meta.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
     onnx.save(proto, str(path))
+
+
+def _declare_fixed_dims(proto: object, shapes: dict[str, list], axes: dict[str, dict[int, str]]) -> None:
+    """Declare every output dimension that is not dynamic with its size (the exporter leaves some symbolic,
+    e.g. the 9 + C columns of ``detections``, computed through a reshape)."""
+    for output in proto.graph.output:  # type: ignore[attr-defined]
+        dynamic = axes.get(output.name, {})
+        for i, (dim, size) in enumerate(zip(output.type.tensor_type.shape.dim, shapes[output.name], strict=True)):
+            if i not in dynamic:
+                dim.Clear()
+                dim.dim_value = int(size)
 
 
 def _run_onnx(path: Path, x: np.ndarray) -> list[np.ndarray]:
@@ -248,8 +329,8 @@ def read_onnx_metadata(path: str | Path) -> dict:
     path = Path(path)
     try:
         proto = onnx.load(str(path), load_external_data=False)
-    except Exception as err:  # noqa: BLE001 - protobuf raises DecodeError and others for damaged files
-        raise InputError(f"{path}: not a readable ONNX file (truncated or damaged?): {str(err)[:200]}") from None
+    except Exception as err:
+        raise InputError(f"{path}: not a readable ONNX file (truncated or damaged?): {str(err)[:200]}") from err
     return _check_meta(path, {p.key: p.value for p in proto.metadata_props})
 
 
@@ -260,7 +341,7 @@ def read_torchscript_metadata(extra: str, path: Path) -> dict:
     try:
         raw = json.loads(extra)
     except json.JSONDecodeError as err:
-        raise InputError(f"{path}: damaged fusion metadata ({err})") from None
+        raise InputError(f"{path}: damaged fusion metadata ({err})") from err
     if not isinstance(raw, dict):
         raise InputError(f"{path}: damaged fusion metadata (not a mapping)")
     return _check_meta(path, raw)
@@ -286,7 +367,13 @@ def _check_meta(path: Path, raw: dict) -> dict:
     bad = [k for k, t in REQUIRED_META.items() if not isinstance(meta.get(k), t)]
     if bad:
         raise InputError(f"{path}: fusion metadata without a valid {', '.join(bad)}")
-    if meta["modality"] not in MODALITY_CHANNELS or len(meta["anchors"]) != 9:
+    meta.setdefault("architecture", DEFAULT_ARCHITECTURE)  # exports written before architectures had names
+    if meta["architecture"] not in architectures():
+        raise InputError(f"{path}: exported {meta['architecture']!r} model; this fusion knows "
+                         f"{', '.join(architectures())}")
+    expected = get_detector(meta["architecture"]).anchor_count
+    if meta["modality"] not in ("fused", "rgb", "xyz") or (expected is not None and len(meta["anchors"]) != expected):
         raise InputError(f"{path}: fusion metadata with modality {meta['modality']!r} and {len(meta['anchors'])} "
-                         "anchors (expected fused, rgb or xyz, and nine)")
+                         f"anchors (expected fused, rgb or xyz, and {expected})")
     return meta
+

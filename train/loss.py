@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from fusion_train.config import LossConfig
 from fusion_train.decode import box_iou, split_head
+from fusion_train.detectors.base import LossParts
 from fusion_train.model import MASKS
 
 SIGMA_CONST = 0.3
@@ -110,20 +111,6 @@ def giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return inter / union.clamp(min=1e-12) - (hull - union) / hull.clamp(min=1e-12)
 
 
-@dataclass
-class LossParts:
-    """The loss and its parts (each already divided by the batch size)."""
-
-    total: torch.Tensor
-    box: torch.Tensor
-    obj: torch.Tensor
-    cls: torch.Tensor
-
-    def items(self) -> dict[str, float]:
-        """Plain floats for logs and progress bars."""
-        return {k: float(getattr(self, "total" if k == "loss" else k).detach()) for k in ("loss", "box", "obj", "cls")}
-
-
 class GaussianYoloLoss:
     """Callable: ``loss(outputs, targets, input_hw)`` -> :class:`LossParts`.
 
@@ -143,86 +130,132 @@ class GaussianYoloLoss:
 
     def __call__(self, outputs: tuple[torch.Tensor, ...], targets: torch.Tensor,
                  input_hw: tuple[int, int]) -> LossParts:
-        cfg = self.config
         device = outputs[0].device
         batch = outputs[0].shape[0]
-        in_h, in_w = input_hw
         anchors = self.anchors.to(device)
         targets = targets.to(device, torch.float32)
         best_anchor = wh_iou(targets[:, 4:6], anchors).argmax(1) if len(targets) else targets.new_zeros(0).long()
         box_loss = obj_loss = cls_loss = torch.zeros((), device=device)
-        for raw, mask in zip(outputs, MASKS):
-            p = split_head(raw.float(), self.num_classes)
-            _, na, gh, gw, _ = p.shape
-            sx, sy = in_w / gw, in_h / gh
-            anchor = anchors[list(mask)]
-            mu_x, mu_y = self._sigmoid(p[..., 0]), self._sigmoid(p[..., 2])
-            sig = self._sigmoid(p[..., [1, 3, 5, 7]])
-            mu_w, mu_h = p[..., 4], p[..., 6]
-
-            # ignore mask: predicted boxes (no gradient) against every truth of their image
-            obj_target = torch.zeros_like(p[..., 8])
-            obj_weight = torch.ones_like(p[..., 8])
-            with torch.no_grad():
-                gy, gx = torch.meshgrid(torch.arange(gh, device=device), torch.arange(gw, device=device),
-                                        indexing="ij")
-                pred = torch.stack([(gx + mu_x) * sx, (gy + mu_y) * sy,
-                                    torch.exp(mu_w.clamp(max=20)) * anchor[:, 0].view(1, na, 1, 1),
-                                    torch.exp(mu_h.clamp(max=20)) * anchor[:, 1].view(1, na, 1, 1)], -1)
-                for b in range(batch):
-                    truth = targets[targets[:, 0] == b]
-                    if len(truth):
-                        best = box_iou(_corners(pred[b].reshape(-1, 4)), _corners(truth[:, 2:6])).amax(1)
-                        obj_weight[b].view(-1)[best > cfg.ignore_thresh] = 0.0
-
-            # responsible anchors of this head
-            in_mask = torch.zeros(len(best_anchor), dtype=torch.bool, device=device)
-            local = torch.full_like(best_anchor, -1)
-            for k, a in enumerate(mask):
-                hit = best_anchor == a
-                in_mask |= hit
-                local[hit] = k
-            t = targets[in_mask]
-            if len(t):
-                a_idx = local[in_mask]
-                b_idx = t[:, 0].long()
-                gxf, gyf = t[:, 2] / sx, t[:, 3] / sy
-                i = gxf.long().clamp(0, gw - 1)
-                j = gyf.long().clamp(0, gh - 1)
-                # a later box overwrites an earlier one at the same anchor and cell (its box, as darknet; darknet
-                # also keeps the earlier box's class as a second positive class, we keep the later one only)
-                key = ((b_idx * na + a_idx) * gh + j) * gw + i
-                order = torch.arange(len(key), device=device)
-                last = torch.zeros(int(key.max()) + 1, dtype=torch.long, device=device).scatter_reduce(
-                    0, key, order, reduce="amax", include_self=False)
-                keep = last[key] == order
-                t, a_idx, b_idx, i, j, gxf, gyf = (v[keep] for v in (t, a_idx, b_idx, i, j, gxf, gyf))
-                scale = 2.0 - (t[:, 4] / in_w) * (t[:, 5] / in_h)
-                sel = (b_idx, a_idx, j, i)
-                tx, ty = gxf - i, gyf - j
-                tw = torch.log(t[:, 4] / anchor[a_idx, 0])
-                th = torch.log(t[:, 5] / anchor[a_idx, 1])
-                mus = torch.stack([mu_x[sel], mu_y[sel], mu_w[sel], mu_h[sel]], 1)
-                sigmas = sig[sel]
-                targets_t = torch.stack([tx, ty, tw, th], 1)
-                if cfg.box == "nll":
-                    mus_g = _ScaleGrad.apply(mus, cfg.iou_normalizer)
-                    sig_g = _ScaleGrad.apply(sigmas, cfg.uc_normalizer)
-                    box_loss = box_loss + gaussian_nll(targets_t, mus_g, sig_g, scale[:, None]).sum()
-                else:
-                    sig_g = _ScaleGrad.apply(sigmas, cfg.uc_normalizer)
-                    box_loss = box_loss + gaussian_nll(targets_t, mus.detach(), sig_g, scale[:, None]).sum()
-                    pred_box = torch.stack([(i + mus[:, 0]) * sx, (j + mus[:, 1]) * sy,
-                                            torch.exp(mus[:, 2].clamp(max=20)) * anchor[a_idx, 0],
-                                            torch.exp(mus[:, 3].clamp(max=20)) * anchor[a_idx, 1]], 1)
-                    box_loss = box_loss + cfg.iou_normalizer * (1.0 - giou(pred_box, t[:, 2:6])).sum()
-                obj_target[sel] = 1.0
-                obj_weight[sel] = 1.0
-                cls_target = F.one_hot(t[:, 1].long(), self.num_classes).float()
-                cls_loss = cls_loss + F.binary_cross_entropy_with_logits(p[..., 9:][sel], cls_target,
-                                                                         reduction="sum")
-            obj_loss = obj_loss + cfg.obj_normalizer * (F.binary_cross_entropy_with_logits(
-                p[..., 8], obj_target, reduction="none") * obj_weight).sum()
+        for raw, mask in zip(outputs, MASKS, strict=True):
+            head = self._head(raw, anchors[list(mask)], input_hw)
+            obj_target = torch.zeros_like(head.p[..., 8])
+            obj_weight = self._ignore_weights(head, targets, batch)
+            found = self._responsible(head, targets, best_anchor, mask)
+            if found is not None:
+                box, cls = self._positive_terms(head, found)
+                box_loss, cls_loss = box_loss + box, cls_loss + cls
+                obj_target[found.sel] = 1.0
+                obj_weight[found.sel] = 1.0
+            obj_loss = obj_loss + self.config.obj_normalizer * (F.binary_cross_entropy_with_logits(
+                head.p[..., 8], obj_target, reduction="none") * obj_weight).sum()
         box_loss, obj_loss, cls_loss = box_loss / batch, obj_loss / batch, cls_loss / batch
         return LossParts(box_loss + obj_loss + cls_loss, box_loss, obj_loss, cls_loss)
 
+    def _head(self, raw: torch.Tensor, anchor: torch.Tensor, input_hw: tuple[int, int]) -> _Head:
+        p = split_head(raw.float(), self.num_classes)
+        _, _, gh, gw, _ = p.shape
+        in_h, in_w = input_hw
+        return _Head(p, anchor, in_w / gw, in_h / gh, in_w, in_h, self._sigmoid(p[..., 0]), self._sigmoid(p[..., 2]),
+                     self._sigmoid(p[..., [1, 3, 5, 7]]), p[..., 4], p[..., 6])
+
+    def _ignore_weights(self, head: _Head, targets: torch.Tensor, batch: int) -> torch.Tensor:
+        """Objectness weights: 0 where a predicted box (no gradient) overlaps a truth of its image beyond
+        ``ignore_thresh``, else 1."""
+        p, anchor = head.p, head.anchor
+        _, na, gh, gw, _ = p.shape
+        obj_weight = torch.ones_like(p[..., 8])
+        with torch.no_grad():
+            gy, gx = torch.meshgrid(torch.arange(gh, device=p.device), torch.arange(gw, device=p.device),
+                                    indexing="ij")
+            pred = torch.stack([(gx + head.mu_x) * head.sx, (gy + head.mu_y) * head.sy,
+                                torch.exp(head.mu_w.clamp(max=20)) * anchor[:, 0].view(1, na, 1, 1),
+                                torch.exp(head.mu_h.clamp(max=20)) * anchor[:, 1].view(1, na, 1, 1)], -1)
+            for b in range(batch):
+                truth = targets[targets[:, 0] == b]
+                if len(truth):
+                    best = box_iou(_corners(pred[b].reshape(-1, 4)), _corners(truth[:, 2:6])).amax(1)
+                    obj_weight[b].view(-1)[best > self.config.ignore_thresh] = 0.0
+        return obj_weight
+
+    @staticmethod
+    def _responsible(head: _Head, targets: torch.Tensor, best_anchor: torch.Tensor,
+                     mask: tuple[int, ...]) -> _Positives | None:
+        """The truths whose best anchor belongs to this head, at the cell of their centre (None: no such truth)."""
+        _, na, gh, gw, _ = head.p.shape
+        in_mask = torch.zeros(len(best_anchor), dtype=torch.bool, device=targets.device)
+        local = torch.full_like(best_anchor, -1)
+        for k, a in enumerate(mask):
+            hit = best_anchor == a
+            in_mask |= hit
+            local[hit] = k
+        t = targets[in_mask]
+        if not len(t):
+            return None
+        a_idx = local[in_mask]
+        b_idx = t[:, 0].long()
+        gxf, gyf = t[:, 2] / head.sx, t[:, 3] / head.sy
+        i = gxf.long().clamp(0, gw - 1)
+        j = gyf.long().clamp(0, gh - 1)
+        # a later box overwrites an earlier one at the same anchor and cell (its box, as darknet; darknet
+        # also keeps the earlier box's class as a second positive class, we keep the later one only)
+        key = ((b_idx * na + a_idx) * gh + j) * gw + i
+        order = torch.arange(len(key), device=targets.device)
+        last = torch.zeros(int(key.max()) + 1, dtype=torch.long, device=targets.device).scatter_reduce(
+            0, key, order, reduce="amax", include_self=False)
+        keep = last[key] == order
+        t, a_idx, b_idx, i, j, gxf, gyf = (v[keep] for v in (t, a_idx, b_idx, i, j, gxf, gyf))
+        return _Positives(t, a_idx, (b_idx, a_idx, j, i), i, j, gxf - i, gyf - j)
+
+    def _positive_terms(self, head: _Head, pos: _Positives) -> tuple[torch.Tensor, torch.Tensor]:
+        """The box and class terms of the responsible anchors."""
+        cfg, t, anchor, sel = self.config, pos.t, head.anchor, pos.sel
+        scale = 2.0 - (t[:, 4] / head.in_w) * (t[:, 5] / head.in_h)
+        tw = torch.log(t[:, 4] / anchor[pos.a_idx, 0])
+        th = torch.log(t[:, 5] / anchor[pos.a_idx, 1])
+        mus = torch.stack([head.mu_x[sel], head.mu_y[sel], head.mu_w[sel], head.mu_h[sel]], 1)
+        sigmas = head.sig[sel]
+        targets_t = torch.stack([pos.tx, pos.ty, tw, th], 1)
+        sig_g = _ScaleGrad.apply(sigmas, cfg.uc_normalizer)
+        if cfg.box == "nll":
+            mus_g = _ScaleGrad.apply(mus, cfg.iou_normalizer)
+            box = gaussian_nll(targets_t, mus_g, sig_g, scale[:, None]).sum()
+        else:
+            box = gaussian_nll(targets_t, mus.detach(), sig_g, scale[:, None]).sum()
+            pred_box = torch.stack([(pos.i + mus[:, 0]) * head.sx, (pos.j + mus[:, 1]) * head.sy,
+                                    torch.exp(mus[:, 2].clamp(max=20)) * anchor[pos.a_idx, 0],
+                                    torch.exp(mus[:, 3].clamp(max=20)) * anchor[pos.a_idx, 1]], 1)
+            box = box + cfg.iou_normalizer * (1.0 - giou(pred_box, t[:, 2:6])).sum()
+        cls_target = F.one_hot(t[:, 1].long(), self.num_classes).float()
+        cls = F.binary_cross_entropy_with_logits(head.p[..., 9:][sel], cls_target, reduction="sum")
+        return box, cls
+
+
+@dataclass
+class _Head:
+    """One head's activated outputs: ``p`` (B, 3, H, W, 9 + C) raw, its anchors (3, 2), cell size in pixels."""
+
+    p: torch.Tensor
+    anchor: torch.Tensor
+    sx: float
+    sy: float
+    in_w: int
+    in_h: int
+    mu_x: torch.Tensor
+    mu_y: torch.Tensor
+    sig: torch.Tensor
+    mu_w: torch.Tensor
+    mu_h: torch.Tensor
+
+
+@dataclass
+class _Positives:
+    """The responsible anchors of a head: their truths, anchor index, index tuple ``sel`` into the head,
+    cells (i, j) and offset targets (tx, ty)."""
+
+    t: torch.Tensor
+    a_idx: torch.Tensor
+    sel: tuple[torch.Tensor, ...]
+    i: torch.Tensor
+    j: torch.Tensor
+    tx: torch.Tensor
+    ty: torch.Tensor

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -131,7 +132,7 @@ def match(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], cls: i
     det_boxes, det_scores, det_image = [], [], []
     gt_boxes, gt_ign, gt_start, gt_end = [], [], [], []
     count = 0
-    for i, (det, gt) in enumerate(zip(detections, truths)):
+    for i, (det, gt) in enumerate(zip(detections, truths, strict=True)):
         d = det[det[:, 5] == cls] if len(det) else np.zeros((0, 6))
         order = np.argsort(-d[:, 4], kind="mergesort")
         if max_dets is not None:
@@ -235,12 +236,12 @@ def summary(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], num_
             iou: float = 0.5, ignored: Sequence[np.ndarray] | None = None) -> dict:
     """Every number of a report: darknet AP (all-point) and VOC 11-point at ``iou``; COCO AP at ``iou``,
     0.75 and 0.5:0.95; per class; and the counts."""
-    per_class = []
+    per_class: list[dict[str, Any]] = []
     for c in range(num_classes):
         dk = match(detections, truths, c, (iou,), "darknet", None, ignored)[0]
         thresholds = sorted({float(iou), *COCO_IOUS.tolist()})
         coco = match(detections, truths, c, thresholds, "coco", 100, ignored)
-        by_t = dict(zip(thresholds, coco))
+        by_t = dict(zip(thresholds, coco, strict=True))
         has = dk.n_truth > 0
         rec, prec = dk.recall_precision()
         entry = {
@@ -254,7 +255,7 @@ def summary(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], num_
         }
         per_class.append(entry)
     keys = ("ap_darknet", "ap_voc11", "ap_coco", "ap75_coco", "ap_coco_50_95")
-    out = {f"m{k}": _mean([p[k] for p in per_class]) for k in keys}
+    out: dict[str, Any] = {f"m{k}": _mean([p[k] for p in per_class]) for k in keys}
     out.update(images=len(truths), ground_truth=sum(p["ground_truth"] for p in per_class),
                detections=sum(p["detections"] for p in per_class), per_class=per_class)
     return out

@@ -10,6 +10,8 @@ holds no training logic.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from fusion_train.config import MODALITY_CHANNELS, ModelConfig
 from fusion_train.darknet import ConvBN, Darknet53, scale_width
@@ -86,9 +88,11 @@ class GaussianYOLOv3(nn.Module):
         """
         k = self.box_values + self.num_classes
         for head in (self.head32, self.head16, self.head8):
-            nn.init.zeros_(head.out.bias)
+            bias = head.out.bias
+            assert bias is not None  # the output convs are built with a bias
+            nn.init.zeros_(bias)
             with torch.no_grad():
-                head.out.bias.view(len(MASKS[0]), k)[:, self.box_values - 1] = -4.595  # logit(0.01)
+                bias.view(len(MASKS[0]), k)[:, self.box_values - 1] = -4.595  # logit(0.01)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         f8, f16, f32 = self.backbone(x)
@@ -123,7 +127,8 @@ def count_flops(model: nn.Module, height: int, width: int) -> int:
     try:
         p = next(model.parameters())
         with torch.no_grad():
-            model(torch.zeros(1, model.in_channels, height, width, dtype=p.dtype, device=p.device))
+            in_channels = cast(int, model.in_channels)  # every detector of the registry exposes it
+            model(torch.zeros(1, in_channels, height, width, dtype=p.dtype, device=p.device))
     finally:
         model.train(was_training)
         for h in handles:

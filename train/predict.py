@@ -14,8 +14,9 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import torch
 from fusion_train.data import DetectionDataset
-from fusion_train.decode import decode, postprocess
-from fusion_train.model import GaussianYOLOv3
+from fusion_train.decode import postprocess
+from fusion_train.detectors import detector_of
+from torch import nn
 
 
 def autocast(device: torch.device, enabled: bool) -> torch.autocast:
@@ -27,14 +28,15 @@ def autocast(device: torch.device, enabled: bool) -> torch.autocast:
     return torch.autocast(device.type, dtype=dtype, enabled=enabled)
 
 
-def model_rows(model: GaussianYOLOv3, amp: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The decoded-rows function of a model in eval mode (what :func:`predict` runs)."""
+def model_rows(model: nn.Module, amp: bool = False) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The decoded-rows function of a model in eval mode (what :func:`predict` runs), decoded by its architecture."""
     device = next(model.parameters()).device
+    detector = detector_of(model)
 
     def rows(images: torch.Tensor) -> torch.Tensor:
         with autocast(device, amp):
-            heads = model(images.to(device, non_blocking=True))
-        return decode(heads, model.anchors, model.num_classes)
+            outputs = model(images.to(device, non_blocking=True))
+        return detector.decode(outputs, model.anchors, model.num_classes)
 
     return rows
 
@@ -57,7 +59,7 @@ def predict(rows_of: Callable[[torch.Tensor], torch.Tensor], data: DetectionData
 
         loader = tqdm(loader, desc=progress, unit="batch", leave=False, dynamic_ncols=True)
     for images, indices in loader:
-        for det, index in zip(postprocess(rows_of(images), conf, nms, max_det), indices):
+        for det, index in zip(postprocess(rows_of(images), conf, nms, max_det), indices, strict=True):
             det = det.float().cpu().numpy().astype(np.float64)
             det[:, :4] = data.letterbox(index).to_image(det[:, :4])
             yield index, det

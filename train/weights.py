@@ -111,9 +111,11 @@ def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str)
         with torch.no_grad():
             if bn is not None:
                 for target in (bn.bias, bn.weight, bn.running_mean, bn.running_var):
+                    assert target is not None  # darknet's BN layers are affine and track statistics
                     target.copy_(_take(values, pos, out_c))
                     pos += out_c
             else:
+                assert conv.bias is not None  # darknet_layers pairs only convs with a bias with no BN
                 conv.bias.copy_(_take(values, pos, out_c))
                 pos += out_c
             kernel = _take(values, pos, out_c * file_in * kh * kw).view(out_c, file_in, kh, kw)
