@@ -42,7 +42,7 @@ from fusion_data.dataset.skips import SKIP_REASONS
 from fusion_data.dataset.topics import job_topics
 from fusion_data.errors import InputError, Interrupted
 from fusion_data.files import check_out_dir
-from fusion_data.ingest.recording import Recording
+from fusion_data.ingest.recording import Recording, recording_name
 from fusion_data.rig import Rig
 
 __all__ = ["SKIP_REASONS", "BuildSummary", "Job", "JobResult", "build_dataset", "run_job"]
@@ -115,7 +115,7 @@ def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfi
 def _name(entries: list[Entry]) -> None:
     """Give unnamed entries their file's name; refuse two names that would share sample ids."""
     for e in entries:
-        e.name = e.name or Path(e.paths[0]).name.removesuffix(".bag").removesuffix(".mcap")
+        e.name = e.name or recording_name(e.paths[0])
     names = [e.name for e in entries]
     dup = {n for n in names if names.count(n) > 1}
     if dup:

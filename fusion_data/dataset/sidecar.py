@@ -35,6 +35,7 @@ from typing import Any
 
 from fusion_data.errors import InputError
 from fusion_data.files import atomic_write, fs_error
+from fusion_data.ingest.recording import recording_name
 
 TRUTH_FORMAT = "fusion-synth-truth"
 TRUTH_VERSION = 1
@@ -45,11 +46,8 @@ BOX_CONVENTION = (
 
 
 def truth_path(recording: Path) -> Path:
-    """The sidecar path of a recording: ``flight.bag`` / ``flight/`` / ``flight.mcap`` -> ``flight.truth.json``."""
-    name = recording.name
-    for suffix in (".bag", ".mcap"):
-        name = name.removesuffix(suffix)
-    return recording.with_name(name + ".truth.json")
+    """The sidecar of a recording (``flight.bag``, ``.mcap``, ``.db3`` or a bag folder): ``flight.truth.json``."""
+    return recording.with_name(recording_name(recording) + ".truth.json")
 
 
 def write_truth(path: Path, header: dict[str, Any], frames: list[dict[str, Any]]) -> None:
