@@ -391,28 +391,27 @@ def export_(
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder (a killed demo continues here)."),
+    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder (a stopped demo continues here)."),
     quick: bool = typer.Option(False, "--quick", help="The smoke path: a tiny run in under a minute."),
     full: bool = typer.Option(False, "--full", help="The paper's settings: full model, 512x512 (for a GPU)."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
 ) -> None:
     """From nothing to Table III: synthesise flights, build the dataset, train fused, vision-only and LiDAR-only
     models, evaluate them, and write a report."""
-    from fusion_eval.demo import PRESETS, run_demo
+    from fusion_pipeline.demo import banner, run_demo
+    from fusion_pipeline.preset import load_preset
     from fusion_train.trainer import resolve_device
 
     from fusion_data.errors import ConfigError
 
     if quick and full:
         raise ConfigError("choose --quick or --full, not both")
-    preset = PRESETS["quick" if quick else "full" if full else "default"]
+    preset = load_preset("quick" if quick else "full" if full else "default")
     dev = resolve_device(device)
-    _say(f"fusion demo ({preset.name}): {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, "
-         f"{preset.epochs} epochs, {dev}; report in {out}")
+    _say(banner(preset, dev, out))
     summary = run_demo(out, preset, dev, progress=_settings.progress, say=_say)
     typer.echo("\nTable III (mAP-50, %):\n" + summary.table_markdown)
     _say(f"\nreport: {summary.out / 'README.md'} (total {summary.total_seconds / 60:.1f} min)")
-
 
 
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",

@@ -84,9 +84,23 @@ def os_error_cause(err: OSError) -> str:
     return (err.strerror or str(err) or type(err).__name__).lower()
 
 
+def _target_of(name: str) -> str:
+    """The file a temporary name of :func:`temp_path` stands for (``d/.a.png.123.tmp`` -> ``d/a.png``)."""
+    p = Path(name)
+    parts = p.name.split(".")
+    if len(parts) >= 4 and parts[0] == "" and parts[-1] == "tmp" and parts[-2].isdigit():
+        return str(p.with_name(".".join(parts[1:-2])))
+    return name
+
+
 def fs_error(path: str | Path, err: OSError, action: str = "cannot write") -> InputError:
-    """The one-line error for a failed file-system operation on ``path``."""
-    where = err.filename if isinstance(err.filename, str) and err.filename else path
+    """The one-line error for a failed file-system operation on ``path``.
+
+    Names the file the OS reports (more precise than ``path`` when ``path`` is
+    a folder), but never the temporary name of an atomic write: the user knows
+    the file, not its temporary twin.
+    """
+    where = _target_of(err.filename) if isinstance(err.filename, str) and err.filename else str(path)
     return InputError(f"{where}: {action}: {os_error_cause(err)}")
 
 
