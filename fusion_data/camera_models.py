@@ -35,6 +35,9 @@ CameraModelName = Literal[
 
 CAMERA_MODELS: tuple[CameraModelName, ...] = get_args(CameraModelName)
 
+Params = Sequence[float] | np.ndarray
+"""A model's parameters in COLMAP's order (a list from a config, or an array)."""
+
 #: Number of parameters of each model.
 CAMERA_MODEL_PARAMS: dict[str, int] = {
     "SIMPLE_PINHOLE": 3,
@@ -46,7 +49,7 @@ CAMERA_MODEL_PARAMS: dict[str, int] = {
     "OPENCV_FISHEYE": 8,
 }
 
-FISHEYE = "OPENCV_FISHEYE"
+FISHEYE: CameraModelName = "OPENCV_FISHEYE"
 #: The models with one focal length f (fx = fy) followed by cx, cy.
 _ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 
@@ -61,12 +64,12 @@ def model_problem(model: str, n_params: int) -> str | None:
     return None
 
 
-def focal_lengths(model: str, params: Sequence[float]) -> list[float]:
+def focal_lengths(model: str, params: Params) -> list[float]:
     """The focal lengths as the model states them: [f] or [fx, fy]."""
     return list(params[:1]) if model in _ONE_FOCAL else list(params[:2])
 
 
-def pinhole(model: str, params: Sequence[float]) -> tuple[float, float, float, float]:
+def pinhole(model: str, params: Params) -> tuple[float, float, float, float]:
     """fx, fy, cx, cy of any model."""
     p = [float(v) for v in params]
     if model in _ONE_FOCAL:
@@ -74,13 +77,13 @@ def pinhole(model: str, params: Sequence[float]) -> tuple[float, float, float, f
     return p[0], p[1], p[2], p[3]
 
 
-def intrinsic_matrix(model: str, params: Sequence[float]) -> np.ndarray:
+def intrinsic_matrix(model: str, params: Params) -> np.ndarray:
     """The 3x3 intrinsic matrix K."""
     fx, fy, cx, cy = pinhole(model, params)
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def opencv_distortion(model: str, params: Sequence[float]) -> np.ndarray:
+def opencv_distortion(model: str, params: Params) -> np.ndarray:
     """OpenCV's coefficients: (k1, k2, p1, p2, k3, k4, k5, k6) for cv2.projectPoints,
     or (k1, k2, k3, k4) of cv2.fisheye for OPENCV_FISHEYE."""
     p = np.asarray(params, dtype=np.float64)
@@ -96,7 +99,7 @@ def opencv_distortion(model: str, params: Sequence[float]) -> np.ndarray:
     return d
 
 
-def camera_info_distortion(model: str, params: Sequence[float]) -> tuple[str, np.ndarray]:
+def camera_info_distortion(model: str, params: Params) -> tuple[str, np.ndarray]:
     """The distortion as a sensor_msgs/CameraInfo states it: (distortion_model, D).
 
     ``plumb_bob`` (k1, k2, p1, p2, k3), ``rational_polynomial`` (k1, k2, p1,

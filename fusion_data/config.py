@@ -153,7 +153,7 @@ def resolve_preset(kind: str, name_or_path: str | Path) -> Path:
     # only a bare name is a preset: a missing path must not fall back to a shipped file
     name = path.stem if path.suffix == ".yaml" else str(name_or_path)
     if len(path.parts) == 1 and name in preset_names(kind):
-        with resources.as_file(resources.files("fusion_configs").joinpath(kind, f"{name}.yaml")) as p:
+        with resources.as_file(resources.files("fusion_configs").joinpath(kind).joinpath(f"{name}.yaml")) as p:
             return Path(p)
     known = ", ".join(preset_names(kind)) or "none"
     raise ConfigError(f"{name_or_path}: no such file and no {kind} preset of that name (presets: {known})")

@@ -218,7 +218,7 @@ def image_to_bgr(msg: object) -> tuple[int, np.ndarray]:
     if hasattr(msg, "format"):  # CompressedImage
         img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)  # type: ignore[attr-defined]
         if img is None:
-            raise InputError(f"compressed image ({msg.format!r}) could not be decoded")  # type: ignore[attr-defined]
+            raise InputError(f"compressed image ({msg.format!r}) could not be decoded")
         return stamp, img
     enc = msg.encoding  # type: ignore[attr-defined]
     if enc not in _CHANNELS:

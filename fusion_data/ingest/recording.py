@@ -188,7 +188,10 @@ class _McapSource(_Source):
         from mcap.stream_reader import StreamReader
 
         self.file.seek(0)
-        schemas, channels, counts, profile = {}, {}, {}, ""
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        counts: dict[int, int] = {}
+        profile = ""
         first, last = None, 0
         good = 0  # end of the last complete record
         cut = None

@@ -191,7 +191,7 @@ class CameraSim:
         out = []
         for k, shape in enumerate(self.scene.shapes):
             owner = self.scene.owner[k]
-            if owner == "ground":
+            if owner == "ground" or shape is None:
                 continue
             if owner == "world":
                 out.append((k, shape, shape.R, shape.t))
@@ -289,15 +289,17 @@ class CameraSim:
         index = np.where(np.isfinite(depth), GROUND, NO_HIT).astype(np.int16)
         silhouette = np.zeros((rows, cols), bool) if silhouette_of is not None else None
         unmarked = np.zeros((1, 1), bool)
+        marked = silhouette_of if silhouette_of is not None else range(0)
+        drawn = silhouette if silhouette is not None else unmarked
         tab = self.table
         for k, _, box in boxes:
             win = grid.window(box)
             if win is None:
                 continue
             c0, r0, c1, r1 = win
-            mark = silhouette is not None and k in silhouette_of
+            mark = k in marked
             kernels.depth_test(D, r0, r1, c0, c1, tab.R[k].T @ (o - tab.t[k]), tab.R[k], tab.size[k],
-                               int(tab.kind[k]), depth, index, k, silhouette if mark else unmarked, mark)
+                               int(tab.kind[k]), depth, index, k, drawn if mark else unmarked, mark)
         return Trace(grid, D, depth, index, silhouette)
 
     def _shade(self, T_wc: np.ndarray, tr: Trace) -> np.ndarray:
@@ -339,7 +341,7 @@ class CameraSim:
     def _sensor(self, radiance: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Gain, tone curve, noise, quantisation; returns BGR uint8."""
         light = self.scene.world.lighting
-        v = np.clip(radiance * light.exposure, 0, 1) ** (1 / 2.2) * 255.0
+        v: np.ndarray = np.clip(radiance * light.exposure, 0, 1) ** (1 / 2.2) * 255.0
         v = cv2.GaussianBlur(v, (0, 0), 0.5)
         n = v.size
         start = int(rng.integers(0, len(self.noise_bank) - n))

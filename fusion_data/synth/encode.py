@@ -13,6 +13,8 @@ to 4 bytes, so points sit 20 bytes apart with no padding after the last one.
 from __future__ import annotations
 
 import struct
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -22,10 +24,10 @@ from fusion_data.ingest.typestore import LIVOX_ROS1, LIVOX_ROS2, Profile, typest
 #: One Livox CustomPoint as ROS1 packs it (19 bytes), the layout the decoder reads.
 CUSTOM_POINT_ROS1 = CUSTOM_POINT
 #: One Livox CustomPoint in CDR: the same fields, 20 bytes apart.
+_NAMES: tuple[str, ...] = CUSTOM_POINT_ROS1.names or ()
+_FIELDS: Mapping[str, Any] = CUSTOM_POINT_ROS1.fields or {}
 CUSTOM_POINT_CDR = np.dtype(
-    {"names": list(CUSTOM_POINT_ROS1.names),
-     "formats": [CUSTOM_POINT_ROS1.fields[n][0] for n in CUSTOM_POINT_ROS1.names],
-     "offsets": [CUSTOM_POINT_ROS1.fields[n][1] for n in CUSTOM_POINT_ROS1.names],
+    {"names": list(_NAMES), "formats": [_FIELDS[n][0] for n in _NAMES], "offsets": [_FIELDS[n][1] for n in _NAMES],
      "itemsize": 20}
 )
 
@@ -63,17 +65,17 @@ class MessageEncoder:
             return bytes(self.store.serialize_ros1(msg, name))
         return bytes(self.store.serialize_cdr(msg, name))
 
-    def header(self, stamp_ns: int, frame_id: str, seq: int = 0) -> object:
+    def header(self, stamp_ns: int, frame_id: str, seq: int = 0) -> Any:
         sec, nsec = _split_ns(stamp_ns)
         stamp = self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
         if self.profile == "ros1":
             return self.types["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id=frame_id)
         return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
-    def _vec(self, v: np.ndarray) -> object:
+    def _vec(self, v: np.ndarray) -> Any:
         return self.types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
-    def _quat(self, q: np.ndarray) -> object:
+    def _quat(self, q: np.ndarray) -> Any:
         return self.types["geometry_msgs/msg/Quaternion"](
             x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
         )
@@ -181,7 +183,7 @@ class MessageEncoder:
         body += b"\0" * (-len(body) % 4)
         body += struct.pack("<I", n)
         packed = np.zeros(n, dtype=CUSTOM_POINT_CDR)
-        for name in CUSTOM_POINT_ROS1.names:
+        for name in _NAMES:
             packed[name] = points[name]
         raw = packed.tobytes()
         return CDR_LE_HEADER + bytes(body) + raw[: max(0, 20 * n - 1)]

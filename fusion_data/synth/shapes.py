@@ -16,9 +16,10 @@ these directly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 #: Hits closer than this (metres along the ray) are ignored (self-intersection guard).
 T_MIN = 1e-6
@@ -46,7 +47,7 @@ class Material:
     specular: float = 0.0
 
 
-@dataclass
+@dataclass(init=False)
 class Shape:
     """One analytic shape placed in its parent (world or a UAV body) by ``R``, ``t``.
 
@@ -57,15 +58,17 @@ class Shape:
     kind: str
     size: np.ndarray
     material: Material
-    R: np.ndarray = field(default_factory=lambda: np.eye(3))
-    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    R: np.ndarray
+    t: np.ndarray
 
-    def __post_init__(self) -> None:
-        self.size = np.asarray(self.size, dtype=np.float64)
-        self.R = np.asarray(self.R, dtype=np.float64)
-        self.t = np.asarray(self.t, dtype=np.float64)
-        if self.kind not in INTERSECT:
-            raise ValueError(f"unknown shape kind {self.kind!r}")
+    def __init__(self, kind: str, size: ArrayLike, material: Material, R: ArrayLike | None = None,
+                 t: ArrayLike | None = None) -> None:
+        if kind not in INTERSECT:
+            raise ValueError(f"unknown shape kind {kind!r}")
+        self.kind, self.material = kind, material
+        self.size = np.asarray(size, dtype=np.float64)
+        self.R = np.eye(3) if R is None else np.asarray(R, dtype=np.float64)
+        self.t = np.zeros(3) if t is None else np.asarray(t, dtype=np.float64)
 
     @property
     def radius(self) -> float:

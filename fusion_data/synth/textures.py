@@ -47,7 +47,7 @@ class GroundTexture:
     """
 
     def __init__(self, image: np.ndarray, metres: float) -> None:
-        levels = [image.astype(np.float32)]
+        levels: list[np.ndarray] = [image.astype(np.float32)]
         while levels[-1].shape[0] > 8:
             levels.append(cv2.pyrDown(levels[-1]))
         self.sizes = np.array([lv.shape[0] for lv in levels], np.int64)
