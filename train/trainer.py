@@ -267,11 +267,12 @@ class Trainer:
         self.history.append(record.row())
         payload = {**self.identity, **self.state.to_checkpoint(), **self._weights(), "rng": rng_state(),
                    "val_map50": record.val_map50}
-        if improved or not self.data.val_rows:
-            save_checkpoint(self.out / "best.pt", payload)
-        write_log(self.out / "log.csv", self.history)
-        save_checkpoint(self.out / "last.pt", payload)
-        self.saved_epoch = record.epoch
+        with _deferred_interrupts():  # a Ctrl-C here stops the run once the epoch is saved
+            if improved or not self.data.val_rows:
+                save_checkpoint(self.out / "best.pt", payload)
+            write_log(self.out / "log.csv", self.history)
+            save_checkpoint(self.out / "last.pt", payload)
+            self.saved_epoch = record.epoch
         if self.scalars is not None:
             self.scalars.add(record)
         self.opts.say(record.line(self.cfg.epochs))
@@ -505,3 +506,30 @@ def _sigterm_interrupts() -> Iterator[None]:
 
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+@contextmanager
+def _deferred_interrupts() -> Iterator[None]:
+    """Ctrl-C and SIGTERM wait until the block is done (a second one does not), then stop the run.
+
+    Keeps an epoch's checkpoints, log and the record of what ``last.pt`` holds together when the user stops a
+    run while they are written. Only in the main thread; elsewhere the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+
+    def defer(signum: int, frame: object) -> None:
+        if received:
+            raise KeyboardInterrupt(f"signal {signum}")
+        received.append(signum)
+
+    previous = {s: signal.signal(s, defer) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if received:
+        raise KeyboardInterrupt(f"signal {received[0]}")
