@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import subprocess
@@ -14,7 +15,10 @@ import torch
 from fusion_train.checkpoint import load_checkpoint, save_checkpoint
 from fusion_train.config import ModelConfig
 from fusion_train.data import DetectionDataset, Normalization
+from fusion_train.decode import decode
+from fusion_train.detectors import get_detector
 from fusion_train.export import (
+    TOLERANCE,
     ExportedDetector,
     export,
     load_torchscript,
@@ -24,7 +28,7 @@ from fusion_train.export import (
 from fusion_train.model import build_model
 
 from fusion_data.dataset.reader import Dataset
-from fusion_data.errors import InputError
+from fusion_data.errors import InputError, StateError
 
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
@@ -32,15 +36,35 @@ ort = pytest.importorskip("onnxruntime")
 NANO = ModelConfig(name="nano", width=0.125, depth=0.1)
 
 
-def _checkpoint(path: Path, modality: str, config: ModelConfig = NANO, imgsz=(96, 64)) -> Path:
-    """A checkpoint of a randomly initialised model with trained-looking BN statistics."""
-    torch.manual_seed(3)
-    model = build_model(config, modality, 1)
+def _trained_scale(model: torch.nn.Module, channels: int) -> None:
+    """BatchNorm as in a trained network: scales and shifts of trained magnitude, and running statistics that
+    are the statistics of the inputs they see, so every layer's activations keep unit scale (default
+    initialisation lets them shrink layer after layer, which hides float32 rounding)."""
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.3, 0.3)
+                m.reset_running_stats()
+                m.momentum = None  # a cumulative average over the calibration batch
+        model.train()
+        model(torch.rand(4, channels, 128, 128))
+        model.eval()
+
+
+def _checkpoint(path: Path, modality: str, config: ModelConfig = NANO, imgsz=(96, 64),
+                trained_scale: bool = False) -> Path:
+    """A checkpoint of a randomly initialised model with trained-looking BN statistics."""
+    torch.manual_seed(3)
+    model = build_model(config, modality, 1)
+    if trained_scale:
+        _trained_scale(model, 6 if modality == "fused" else 3)
+    else:
+        with torch.no_grad():
+            for m in model.modules():
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.running_mean.uniform_(-0.2, 0.2)
+                    m.running_var.uniform_(0.5, 2.0)
     scale = [1.0, 1.0, 1.0] if modality == "rgb" else [12.0, 3.0, 1.5]
     save_checkpoint(path, {"model": config.model_dump(mode="json"), "modality": modality, "classes": ["target"],
                            "channels": [], "normalization": Normalization(xyz_scale=tuple(scale)).to_dict(),
@@ -119,12 +143,46 @@ def test_raw_only_export_and_fixed_size(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_full_size_model_exports(tmp_path: Path) -> None:
-    """The full 6-channel Darknet-53 model: ONNX export with its parity check (at a small input, for time)."""
-    ckpt = _checkpoint(tmp_path / "full.pt", "fused", ModelConfig(), imgsz=(128, 96))
+def test_the_deployment_model_exports_at_512(tmp_path: Path) -> None:
+    """The paper's full 6-channel model at 512x512 with activations of trained scale: heads reach several units,
+    decoded sizes thousands of pixels, and the export passes its parity check."""
+    ckpt = _checkpoint(tmp_path / "full.pt", "fused", ModelConfig(), imgsz=(512, 512), trained_scale=True)
     summary = export(ckpt, "onnx", tmp_path / "full.onnx")
-    assert summary.max_abs_diff <= 1e-4
+    assert summary.tolerance > TOLERANCE["onnx"]  # the heads' scale is above 1: their tolerance grows with it
+    assert summary.max_abs_diff > 10 * summary.tolerance  # decoded sizes in pixels differ by more than the heads
     assert (tmp_path / "full.onnx").stat().st_size > 200e6  # 61.5 M float32 parameters
+    dims = [d.dim_value for d in onnx.load(str(summary.path), load_external_data=False).graph.output[0]
+            .type.tensor_type.shape.dim]
+    assert dims[2] == 10
+
+
+def test_decoded_tolerance_bounds_what_a_head_difference_does() -> None:
+    """The derivation behind the decoded tolerance: heads moved by up to tol move every decoded value by no more
+    than the allowance (w, h: |w| tol, their relative error is the heads' absolute error)."""
+    torch.manual_seed(0)
+    model = build_model(NANO, "fused", 2).eval()
+    with torch.no_grad():
+        heads = [h * 4 for h in model(torch.rand(2, 6, 64, 96))]  # heads of trained magnitude
+    tol = 1e-3
+    moved = [h + (torch.rand_like(h) * 2 - 1) * tol for h in heads]
+    detector = get_detector("gaussian-yolov3")
+    a = decode(tuple(heads), model.anchors, 2).numpy()
+    b = decode(tuple(moved), model.anchors, 2).numpy()
+    allowed = detector.decoded_tolerance(a, tol)
+    assert (np.abs(a - b) <= allowed).all()
+    assert np.abs(a - b)[..., 2:4].max() > tol  # sizes do move by more than the heads: a relative term is needed
+    assert allowed[..., 2:4].max() > 100 * tol and allowed[..., 4:].max() == pytest.approx(1.25 * tol)
+
+
+def test_every_output_dimension_but_the_dynamic_ones_is_declared(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    for dynamic in (False, True):
+        summary = export(ckpt, "onnx", tmp_path / f"m{dynamic}.onnx", dynamic=dynamic)
+        graph = onnx.load(str(summary.path)).graph
+        shapes = {o.name: [d.dim_value or d.dim_param for d in o.type.tensor_type.shape.dim] for o in graph.output}
+        assert shapes["detections"] == ["batch", "anchors", 10]  # 9 + 1 class, fixed
+        assert shapes["head32"] == (["batch", 30, "head32_h", "head32_w"] if dynamic else ["batch", 30, 2, 3])
+        assert summary.metadata["output_shapes"]["head8"] == ["batch", 30, 8, 12]
 
 
 def test_bad_inputs_are_one_line_errors(tmp_path: Path) -> None:
@@ -181,6 +239,32 @@ def test_a_trained_model_exports_at_512(overfit_run: tuple[Path, float], tmp_pat
     run, _ = overfit_run
     summary = export(run / "last.pt", "onnx", tmp_path / "m.onnx", imgsz=(512, 512))
     assert summary.max_abs_diff < 1e-3
+
+
+def test_an_output_path_that_is_a_folder_is_refused_first(tmp_path: Path) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    (tmp_path / "taken.onnx").mkdir()
+    with pytest.raises(StateError, match=r"taken\.onnx: the export file is an existing folder, not a file"):
+        export(tmp_path / "missing.pt", "onnx", tmp_path / "taken.onnx")
+    r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "export", str(ckpt), "-o",
+                        str(tmp_path / "taken.onnx")], capture_output=True, text=True, check=False)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "existing folder" in r.stderr, r.stderr
+
+
+def test_a_full_disk_keeps_the_previous_export(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    ckpt = _checkpoint(tmp_path / "m.pt", "fused")
+    path = export(ckpt, "torchscript", tmp_path / "m.torchscript").path
+    before = path.read_bytes()
+
+    def full(*_args: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full)
+    with pytest.raises(InputError) as err:
+        export(ckpt, "torchscript", path)
+    assert str(err.value) == f"{path}: cannot write the export: no space left on the device"
+    monkeypatch.undo()
+    assert path.read_bytes() == before and not list(tmp_path.glob(".*.tmp"))
 
 
 def test_export_refuses_an_unsupported_opset_and_its_own_checkpoint(tmp_path: Path) -> None:
