@@ -79,7 +79,7 @@ def test_a_record_without_op_is_skipped_and_noted(tmp_path: Path) -> None:
 @pytest.mark.parametrize("fields, problem", [
     ({"op": b"\x09"}, "no valid op field (op = b'\\t')"),
     ({"op": b"\x05\x05", "compression": b"none", "size": b"\0" * 4}, "no valid op field"),
-    ({"op": b"\x04", "compression": b"none", "size": b"\0" * 4}, "a index data record without its ver, conn, count"),
+    ({"op": b"\x04", "compression": b"none", "size": b"\0" * 4}, "an index data record without its ver, conn, count"),
     ({"op": b"\x02", "conn": b"\0" * 4, "time": b"\0" * 7}, "a message record whose time field(s) have the wrong size"),
     ({"op": b"\x07"}, "a connection record without its conn field(s)"),
 ])

@@ -34,8 +34,8 @@ _FIELDS: dict[int, dict[str, int | None]] = {
     OP_CHUNK_INFO: {"ver": 4, "chunk_pos": 8, "start_time": 8, "end_time": 8, "count": 4},
     OP_CONNECTION: {"conn": 4},
 }
-_KINDS = {OP_MESSAGE: "message", OP_BAG_HEADER: "bag header", OP_INDEX: "index data", OP_CHUNK: "chunk",
-          OP_CHUNK_INFO: "chunk info", OP_CONNECTION: "connection"}
+_KINDS = {OP_MESSAGE: "a message", OP_BAG_HEADER: "a bag header", OP_INDEX: "an index data", OP_CHUNK: "a chunk",
+          OP_CHUNK_INFO: "a chunk info", OP_CONNECTION: "a connection"}
 
 
 class Ros1FormatError(Exception):
@@ -132,10 +132,10 @@ def record_problem(fields: dict[str, bytes]) -> str | None:
     kind, wanted = _KINDS[op[0]], _FIELDS[op[0]]
     missing = [name for name in wanted if name not in fields]
     if missing:
-        return f"a {kind} record without its {', '.join(missing)} field(s)"
+        return f"{kind} record without its {', '.join(missing)} field(s)"
     wrong = [name for name, size in wanted.items() if size is not None and len(fields[name]) != size]
     if wrong:
-        return f"a {kind} record whose {', '.join(wrong)} field(s) have the wrong size"
+        return f"{kind} record whose {', '.join(wrong)} field(s) have the wrong size"
     return None
 
 
