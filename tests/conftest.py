@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from fusion_data.synth.config import SynthConfig
+from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.recorder import SynthSummary, synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,8 +32,7 @@ class RecordingFactory:
         cfg = SynthConfig(**{"duration_s": 1.5, **options})
         key = cfg.model_dump_json()
         if key not in self.cache:
-            suffix = {"bag": ".bag", "mcap-ros1": ".mcap"}.get(cfg.format, "")
-            out = self.folder / f"rec{len(self.cache)}{suffix}"
+            out = self.folder / f"rec{len(self.cache)}{FORMAT_SUFFIX[cfg.format]}"
             self.cache[key] = synthesize(cfg, out)
         return self.cache[key]
 
