@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 from fusion_train import augment
-from fusion_train.config import MODALITY_CHANNELS, AugmentConfig
+from fusion_train.config import MODALITY_CHANNELS, AugmentConfig, Modality
 from torch.utils.data import Sampler
 
 from fusion_data.dataset.format import decode_xyz
@@ -99,7 +99,7 @@ def estimate_xyz_scale(ds: Dataset, rows: Sequence[SampleRow], n: int = XYZ_SCAL
     return tuple(float(max(r, 1e-3)) for r in rms)
 
 
-def to_input(bgr: np.ndarray, xyz: np.ndarray, modality: str, norm: Normalization) -> np.ndarray:
+def to_input(bgr: np.ndarray, xyz: np.ndarray, modality: Modality, norm: Normalization) -> np.ndarray:
     """BGR uint8 + XYZ metres (H, W, 3 each) -> normalised (C, H, W) float32 for the modality."""
     channels = MODALITY_CHANNELS[modality]
     out = np.empty((len(channels), *bgr.shape[:2]), np.float32)
@@ -150,7 +150,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         seed: base of the per-sample random streams.
     """
 
-    def __init__(self, ds: Dataset, rows: Sequence[SampleRow], modality: str, norm: Normalization,
+    def __init__(self, ds: Dataset, rows: Sequence[SampleRow], modality: Modality, norm: Normalization,
                  imgsz: tuple[int, int], augment: AugmentConfig | None = None, seed: int = 0) -> None:
         if modality not in MODALITY_CHANNELS:
             raise InputError(f"modality {modality!r}: expected one of {', '.join(MODALITY_CHANNELS)}")

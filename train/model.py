@@ -13,9 +13,11 @@ from __future__ import annotations
 from typing import cast
 
 import torch
-from fusion_train.config import MODALITY_CHANNELS, ModelConfig
+from fusion_train.config import MODALITY_CHANNELS, Modality, ModelConfig
 from fusion_train.darknet import ConvBN, Darknet53, scale_width
 from torch import nn
+
+from fusion_data.errors import ConfigError
 
 #: Values per anchor besides the classes: four (mu, sigma) pairs and the objectness.
 BOX_VALUES = 9
@@ -102,8 +104,17 @@ class GaussianYOLOv3(nn.Module):
         return p32, p16, p8
 
 
-def build_model(config: ModelConfig, modality: str, num_classes: int) -> GaussianYOLOv3:
-    """The detector for a modality: ``fused`` takes 6 input channels, ``rgb`` and ``xyz`` 3."""
+def build_model(config: ModelConfig, modality: Modality, num_classes: int) -> GaussianYOLOv3:
+    """The Gaussian YOLOv3 of a modality: ``fused`` takes 6 input channels, ``rgb`` and ``xyz`` 3.
+
+    (Any architecture: ``fusion_train.detectors.get_detector(config.architecture).build``.)
+
+    Raises:
+        ConfigError: the config is of another architecture.
+    """
+    if config.architecture != "gaussian-yolov3":
+        raise ConfigError(f"build_model builds gaussian-yolov3 models, not {config.architecture} (build it through "
+                          "fusion_train.detectors)")
     return GaussianYOLOv3(config, len(MODALITY_CHANNELS[modality]), num_classes)
 
 

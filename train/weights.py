@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fusion_train.config import MODALITY_CHANNELS
+from fusion_train.config import MODALITY_CHANNELS, Modality
 from fusion_train.darknet import ConvBN
 from fusion_train.model import GaussianYOLOv3
 from torch import nn
@@ -52,7 +52,7 @@ def darknet_layers(model: GaussianYOLOv3) -> list[tuple[nn.Conv2d, nn.BatchNorm2
     return out
 
 
-def adapt_first_conv(weight: torch.Tensor, src: str, dst: str) -> torch.Tensor:
+def adapt_first_conv(weight: torch.Tensor, src: Modality, dst: Modality) -> torch.Tensor:
     """A first-layer kernel of modality ``src`` (``rgb`` for darknet files) for modality ``dst``."""
     have = MODALITY_CHANNELS[src]
     want = MODALITY_CHANNELS[dst]
@@ -68,7 +68,7 @@ def adapt_first_conv(weight: torch.Tensor, src: str, dst: str) -> torch.Tensor:
     return torch.cat(parts, 1) * 0.5
 
 
-def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: str) -> int:
+def load_darknet_weights(model: GaussianYOLOv3, path: str | Path, modality: Modality) -> int:
     """Fill the model's layers from a darknet weight file (trained on RGB); returns the layers filled.
 
     A file of the whole network whose heads have another size (standard
@@ -153,8 +153,8 @@ def _take(values: np.ndarray, pos: int, n: int) -> torch.Tensor:
     return torch.from_numpy(values[pos:pos + n].copy())
 
 
-def load_shared_weights(model: GaussianYOLOv3, state: dict[str, torch.Tensor], src: str,
-                        dst: str) -> tuple[int, list[str]]:
+def load_shared_weights(model: GaussianYOLOv3, state: dict[str, torch.Tensor], src: Modality,
+                        dst: Modality) -> tuple[int, list[str]]:
     """Copy the layers of a checkpoint's ``state_dict`` (modality ``src``) into the model (``dst``).
 
     Every tensor of the same name and shape is copied; the first convolution is
