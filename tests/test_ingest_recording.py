@@ -13,6 +13,7 @@ import shutil
 import struct
 from functools import cache
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -28,10 +29,10 @@ from fusion_data.errors import InputError
 from fusion_data.ingest.decode import CAMERA_TYPES, LIDAR_TYPES, POSE_TYPES, decode_cloud, image_to_bgr
 from fusion_data.ingest.recording import RECORDING_SUFFIXES, Recording, recording_name
 from fusion_data.rig import load_rig
-from fusion_data.synth.config import SynthConfig
+from fusion_data.synth.config import Format, SynthConfig
 
 TOPICS = load_rig("bit-mid40-zed2").topics
-FORMATS = ("bag", "mcap", "db3", "mcap-ros1")
+FORMATS = get_args(Format)  # every format the synthetic recorder writes
 ROS1_FORMATS = ("bag", "mcap-ros1")
 START = SynthConfig().start_time_ns
 LIVOX = {True: "livox_ros_driver/msg/CustomMsg", False: "livox_ros_driver2/msg/CustomMsg"}
