@@ -1,11 +1,11 @@
 """Detector architectures behind one interface, looked up by the model config's ``architecture`` name.
 
-Gaussian YOLOv3 (``gaussian-yolov3``, the default) is registered when the
-registry is first used (not on import: its modules import the interface from
-here). Another architecture is a
-:class:`~fusion_train.detectors.base.Detector` subclass passed to
-:func:`register`; model configs, checkpoints and exports then name it in
-their ``architecture`` field.
+Gaussian YOLOv3 (``gaussian-yolov3``, the default) is built in, registered
+when the registry is first used (not on import: its modules import the
+interface from here). Another architecture is a
+:class:`~fusion_train.detectors.base.Detector` subclass, listed in
+:func:`_built_in` or passed to :func:`register` at run time; model configs,
+checkpoints and exports then name it in their ``architecture`` field.
 """
 
 from __future__ import annotations
@@ -22,15 +22,21 @@ DEFAULT_ARCHITECTURE = "gaussian-yolov3"
 _REGISTRY: dict[str, Detector] = {}
 
 
-def _registry() -> dict[str, Detector]:
-    """The entries, the default first (registered on first use)."""
-    if DEFAULT_ARCHITECTURE not in _REGISTRY:
-        from fusion_train.detectors.gaussian_yolov3 import GaussianYOLOv3Detector
+def _built_in() -> list[Detector]:
+    """The architectures this package ships, the default first (imported here, on first use of the registry:
+    their modules import the interface from this package)."""
+    from fusion_train.detectors.gaussian_yolov3 import GaussianYOLOv3Detector
 
-        others = dict(_REGISTRY)
+    return [GaussianYOLOv3Detector()]
+
+
+def _registry() -> dict[str, Detector]:
+    """The entries, the built-in ones first."""
+    if DEFAULT_ARCHITECTURE not in _REGISTRY:
+        added = dict(_REGISTRY)
         _REGISTRY.clear()
-        _REGISTRY[DEFAULT_ARCHITECTURE] = GaussianYOLOv3Detector()
-        _REGISTRY.update(others)
+        _REGISTRY.update({d.name: d for d in _built_in()})
+        _REGISTRY.update(added)
     return _REGISTRY
 
 
