@@ -22,9 +22,11 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import typer
 from fusion_eval.bench_all import BENCH_ALL
+from fusion_train.config import Modality
 
 from fusion_data import __version__
 from fusion_data.subsets import Subset
+from fusion_data.synth.config import Flight, Format, ImageEncoding, LayoutChoice, LidarMessage
 
 if TYPE_CHECKING:
     from fusion_data.bench import BenchReport
@@ -131,19 +133,19 @@ def synth(
     scenario: Subset | None = typer.Option(None, "--scenario",
                                            help="Light: good light, low light, complete darkness, or GL with the "
                                            "distractor instead of the target.", show_default="GL"),
-    flight: Literal["hover", "line", "square", "circle"] | None = typer.Option(None, "--flight",
+    flight: Flight | None = typer.Option(None, "--flight",
                                          help="Detector flight.", show_default="hover"),
     duration: float | None = typer.Option(None, "--duration", help="Length in seconds.", show_default="10"),
-    fmt: Literal["bag", "mcap", "db3", "mcap-ros1"] | None = typer.Option(None, "--format",
+    fmt: Format | None = typer.Option(None, "--format",
                                       help="bag: ROS1; mcap / db3: ROS2 bag folder (mcap or sqlite3 storage); "
                                       "mcap-ros1: bare MCAP file with the ros1 profile.", show_default="bag"),
-    lidar_msg: Literal["custom", "pointcloud2"] | None = typer.Option(
+    lidar_msg: LidarMessage | None = typer.Option(
         None, "--lidar-msg", help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
-    image: Literal["raw", "jpeg"] | None = typer.Option(None, "--image",
+    image: ImageEncoding | None = typer.Option(None, "--image",
                                         help="Image bgra8 or CompressedImage jpeg.", show_default="raw"),
     seed: int | None = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
     rig: str | None = typer.Option(None, "--rig", help="Rig preset name or YAML.", show_default="bit-mid40-zed2"),
-    layout: Literal["auto", "field", "street", "forest", "hangar"] | None = typer.Option(None, "--layout",
+    layout: LayoutChoice | None = typer.Option(None, "--layout",
                                          help="Scene layout.", show_default="auto, from the seed"),
     config: Path | None = typer.Option(None, "--config", help="Synth YAML; options given here override it."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing recording."),
@@ -249,7 +251,7 @@ def inspect(
 @app.command()
 def train(
     dataset: Path = typer.Argument(..., help="Dataset folder (format version 1)."),
-    modality: Literal["fused", "rgb", "xyz"] | None = typer.Option(None, "--modality", "-m",
+    modality: Modality | None = typer.Option(None, "--modality", "-m",
                                                                    help="fused: RGBXYZ (6 channels); rgb: vision "
                                                                    "only; xyz: LiDAR only.", show_default="fused"),
     model: str = typer.Option("full", "--model", help="Model preset (full, small, nano) or YAML."),

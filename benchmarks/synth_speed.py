@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fusion_data.synth.config import SynthConfig, WorldOptions
+from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig, WorldOptions
 from fusion_data.synth.lidar import rosette_directions
 from fusion_data.synth.recorder import synthesize
 from fusion_data.synth.scene import Scene
@@ -32,7 +32,6 @@ from fusion_data.synth.shapes import INTERSECT, ray_sphere_candidates
 from fusion_data.synth.world import build_world
 
 #: The file suffix of each recording format (ROS2 bags are folders, without one).
-SUFFIX = {"bag": ".bag", "mcap-ros1": ".mcap"}
 
 
 def _numpy_cast(scene: Scene, o: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -94,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                     for flight in args.flights.split(","):
                         cfg = SynthConfig(scenario=scen, flight=flight, duration_s=args.duration, seed=args.seed,
                                           format=fmt, image=args.image, world=WorldOptions(layout=layout))
-                        out = Path(tmp) / f"{fmt}-{layout}-{scen}-{flight}{SUFFIX.get(fmt, '')}"
+                        out = Path(tmp) / f"{fmt}-{layout}-{scen}-{flight}{FORMAT_SUFFIX.get(fmt, '')}"
                         t0 = time.perf_counter()
                         s = synthesize(cfg, out)
                         wall = time.perf_counter() - t0

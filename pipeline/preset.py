@@ -9,12 +9,13 @@ file and the key, as for every other config of the project.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 from pydantic import ConfigDict, Field, ValidationError, field_validator
 from pydantic_core import PydanticCustomError
 
 from fusion_data.config import StrictModel, load_model, resolve_preset, validate
+from fusion_data.synth.config import Layout
 
 if TYPE_CHECKING:
     from fusion_train.config import ModelConfig, TrainConfig
@@ -43,7 +44,7 @@ class DemoPreset(StrictModel):
     gamma: float = Field(0.1, gt=0)
     augment: dict[str, float] = Field(default_factory=dict, description="Augmentations that differ from the "
                                       "training config's defaults.")
-    layouts: tuple[str, ...] = Field(("field", "street", "forest", "hangar"), min_length=1)
+    layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
 
     @field_validator("seconds")
     @classmethod
@@ -72,11 +73,9 @@ class DemoPreset(StrictModel):
     @field_validator("layouts")
     @classmethod
     def _known_layouts(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        from fusion_data.synth.world import LAYOUTS
-
-        unknown = [layout for layout in v if layout not in LAYOUTS]
+        unknown = [layout for layout in v if layout not in get_args(Layout)]
         if unknown:
-            raise _invalid(f"unknown layout {unknown[0]!r} (layouts: {', '.join(LAYOUTS)})")
+            raise _invalid(f"unknown layout {unknown[0]!r} (layouts: {', '.join(get_args(Layout))})")
         return v
 
     def replace(self, **changes: Any) -> DemoPreset:

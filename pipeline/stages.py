@@ -19,6 +19,7 @@ from fusion_train.config import Modality
 from fusion_train.pool import JobResult, Say, TrainJob, train_jobs
 
 from fusion_data.dataset.format import SPLITS
+from fusion_data.ingest.recording import recording_name
 
 if TYPE_CHECKING:
     from fusion_eval.results import EvalResults
@@ -116,7 +117,7 @@ def build(dataset: Path, preset: DemoPreset, recordings: Sequence[Recording], pr
     from fusion_data.rig import load_rig
 
     if not (dataset / "dataset.yaml").is_file():
-        entries = [Entry([r.path], r.planned.subset, r.planned.split, name=r.path.stem) for r in recordings]
+        entries = [Entry([r.path], r.planned.subset, r.planned.split, name=recording_name(r.path)) for r in recordings]
         cfg = BuildConfig(k=preset.k, method=preset.method, gamma=preset.gamma)
         build_dataset(entries, load_rig("bit-mid40-zed2"), cfg, dataset, overwrite=True, progress=progress)
     ds = Dataset(dataset)

@@ -26,6 +26,7 @@ from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.labels import Box
 from fusion_data.dataset.manifest import Entry
 from fusion_data.dataset.reader import Dataset
+from fusion_data.ingest.recording import recording_name
 from fusion_data.rig import Rig
 
 
@@ -67,7 +68,7 @@ def synth_recordings(folder: Path, count: int, duration_s: float) -> list[Path]:
 
 
 def _entries(paths: list[Path]) -> list[Entry]:
-    return [Entry([p], "GL", "train", name=p.stem) for p in paths]
+    return [Entry([p], "GL", "train", name=recording_name(p)) for p in paths]
 
 
 def _timed_build(paths: list[Path], rig: Rig, cfg: BuildConfig, out: Path, workers: int) -> tuple[float, int]:

@@ -18,7 +18,13 @@ Flight = Literal["hover", "line", "square", "circle"]
 """How the detector flies (see :mod:`fusion_data.synth.motion`)."""
 Layout = Literal["field", "street", "forest", "hangar"]
 """The scene around the target (see :mod:`fusion_data.synth.world`)."""
+LayoutChoice = Literal["auto", Layout]
+"""A layout, or ``auto``: one picked from the seed."""
 Format = Literal["bag", "mcap", "db3", "mcap-ros1"]
+LidarMessage = Literal["custom", "pointcloud2"]
+"""Livox CustomMsg or sensor_msgs/PointCloud2 (PointXYZRTLT)."""
+ImageEncoding = Literal["raw", "jpeg"]
+"""sensor_msgs/Image bgra8 or CompressedImage jpeg."""
 
 #: File name suffix of each format (ROS2 bags are directories).
 FORMAT_SUFFIX = {"bag": ".bag", "mcap": "", "db3": "", "mcap-ros1": ".mcap"}
@@ -27,7 +33,7 @@ FORMAT_SUFFIX = {"bag": ".bag", "mcap": "", "db3": "", "mcap-ros1": ".mcap"}
 class WorldOptions(StrictModel):
     """What the world looks like and how the detector flies."""
 
-    layout: Literal["auto", Layout] = Field(
+    layout: LayoutChoice = Field(
         "auto", description="scene layout; auto picks one from the seed"
     )
     look_away_fraction: float = Field(
@@ -51,8 +57,8 @@ class SynthConfig(StrictModel):
     duration_s: float = Field(10.0, gt=0, le=3600)
     seed: int = Field(0, ge=0, lt=2**32)
     format: Format = Field("bag", description="bag: ROS1; mcap / db3: ROS2 bag directory; mcap-ros1: bare MCAP")
-    lidar_msg: Literal["custom", "pointcloud2"] = Field("custom", description="Livox CustomMsg or PointCloud2")
-    image: Literal["raw", "jpeg"] = Field("raw", description="sensor_msgs/Image bgra8 or CompressedImage jpeg")
+    lidar_msg: LidarMessage = Field("custom", description="Livox CustomMsg or PointCloud2")
+    image: ImageEncoding = Field("raw", description="sensor_msgs/Image bgra8 or CompressedImage jpeg")
     jpeg_quality: int = Field(90, ge=1, le=100)
     compression: Literal["none", "lz4", "bz2"] = Field("none", description="ROS1 bag chunk compression")
     rig: str = Field("bit-mid40-zed2", description="rig preset name or YAML path")
