@@ -187,7 +187,6 @@ class Trainer:
                 self.save(EpochRecord(epoch + 1, self.state.iteration, self.schedule(self.state.iteration - 1),
                                       losses, self.validate_epoch(epoch), n_images / max(seconds, 1e-9), seconds))
             self.dist.barrier()
-        self.epoch_running = None
         total = time.perf_counter() - t_start
         self.dist.close()
         return TrainSummary(self.out, self.cfg.epochs, self.state.best, self.out / "last.pt", self.out / "best.pt",
@@ -433,13 +432,13 @@ class Trainer:
 
     def _stopped(self) -> str:
         """What an interrupted run kept, and how to continue."""
+        last = self.out / "last.pt"
+        if self.saved_epoch is not None and self.saved_epoch >= self.cfg.epochs:
+            return f"stopped after the last epoch: {last} holds all {self.saved_epoch} epochs; the run is complete"
         where = (f"stopped in epoch {self.epoch_running + 1}" if self.epoch_running is not None
                  else "stopped before training")
-        last = self.out / "last.pt"
         if self.saved_epoch is None:
             return f"{where}: no checkpoint was written yet; run the same command again to start over"
-        if self.saved_epoch >= self.cfg.epochs:
-            return f"{where}: {last} holds all {self.saved_epoch} epochs; the run is complete"
         return f"{where}: {last} holds epoch {self.saved_epoch}; continue with --resume {self.out}"
 
 
