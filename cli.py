@@ -387,7 +387,7 @@ def export_(
     _say(f"wrote {summary.path} ({fmt}{opset_note}, {m['modality']} "
          f"{','.join(m['channels'])}, {m['imgsz'][0]}x{m['imgsz'][1]}{', dynamic size' if dynamic else ''}, "
          f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g}"
-         + (f" + {summary.rtol:g} x |value|)" if summary.rtol else ")")
+         + (f" + {summary.rtol:g} x |value|)" if half else f"; decoded sizes {summary.rtol:g} x |value|)")
          + (f"; to the float32 checkpoint {summary.fp32_diff:.2e}" if half else ""))
 
 
@@ -623,7 +623,12 @@ def run(args: Sequence[str]) -> int:
 
 def main() -> None:
     """Console entry point: :func:`run` on this process's arguments."""
-    sys.exit(run(sys.argv[1:]))
+    status = run(sys.argv[1:])
+    if status == 130:
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # stopped and said so: a late Ctrl-C must not change that
+    sys.exit(status)
 
 
 if __name__ == "__main__":

@@ -37,10 +37,11 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
-def atomic_write(path: str | Path, data: bytes | str, *, durable: bool = False) -> None:
+def atomic_write(path: str | Path, data: bytes | bytearray | memoryview | str, *, durable: bool = False) -> None:
     """Write ``data`` under a temporary name, then rename: a reader never sees half a file.
 
-    ``durable`` also flushes the file to the disk before the rename (for files
+    ``data`` may be any bytes-like object (a memoryview of a large buffer is
+    written without a copy) or text (UTF-8). ``durable`` also flushes the file to the disk before the rename (for files
     whose loss costs hours, such as checkpoints). On any failure the temporary
     file is removed and the previous content of ``path`` is untouched.
     """

@@ -1,59 +1,16 @@
-"""The build's worker processes: they die with their parent, and a build stopped any way resumes to the same dataset."""
+"""The build's worker processes: a build stopped any way (kill -9, Ctrl-C, SIGTERM) resumes to the same dataset."""
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
-import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 from buildruns import children, cli, rows_written, same_dataset, start, wait_for_rows, wait_gone
 
-from fusion_data.dataset.pool import _worker_start
-
 linux = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal and /proc: Linux only")
-
-_POOL = textwrap.dedent("""
-    import os, sys, time
-    from concurrent.futures import ProcessPoolExecutor
-    import multiprocessing
-    from fusion_data.dataset.pool import _worker_start
-    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork"), initializer=_worker_start,
-                               initargs=(os.getpid(),))
-    pids = set()
-    while len(pids) < 2:
-        pids.add(pool.submit(os.getpid).result())
-    futures = [pool.submit(time.sleep, 60) for _ in range(2)]
-    print(" ".join(map(str, sorted(pids))), flush=True)
-    time.sleep(60)
-""")
-
-
-@linux
-def test_workers_die_with_their_parent():
-    parent = subprocess.Popen([sys.executable, "-c", _POOL], stdout=subprocess.PIPE, text=True)
-    workers = [int(p) for p in parent.stdout.readline().split()]
-    assert len(workers) == 2 and set(workers) <= set(children(parent.pid))
-    parent.kill()  # SIGKILL, as the OOM killer would: no chance to clean up
-    parent.wait()
-    assert wait_gone(workers) == []
-
-
-@linux
-def test_a_worker_whose_parent_is_already_gone_ends_at_once():
-    ctx = multiprocessing.get_context("fork")
-    orphan = ctx.Process(target=_worker_start, args=(os.getpid() + 1_000_000,))  # "started by" another process
-    orphan.start()
-    orphan.join(10)
-    assert orphan.exitcode == 1
-    worker = ctx.Process(target=_worker_start, args=(os.getpid(),))
-    worker.start()
-    worker.join(10)
-    assert worker.exitcode == 0
 
 
 def _two_recordings(recording):

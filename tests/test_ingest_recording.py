@@ -237,12 +237,12 @@ def test_require(recordings) -> None:
         for topic, i in rec.topics.items():  # the recording's topics with their types
             assert f"{topic} [{i.msgtype}]" in text
         hint = text.split("right type")[1]
-        assert TOPICS.camera in hint.split("(recording topics")[0]  # suggested: the topic of a right type
-        assert TOPICS.imu not in hint.split("(recording topics")[0]
+        assert TOPICS.camera in hint.split("recording topics")[0]  # suggested: the topic of a right type
+        assert TOPICS.imu not in hint.split("recording topics")[0]
 
         with pytest.raises(InputError) as err:
             rec.require("pose", "/nowhere", POSE_TYPES)
-        hint = str(err.value).split("right type")[1].split("(recording topics")[0]
+        hint = str(err.value).split("right type")[1].split("recording topics")[0]
         assert TOPICS.pose in hint and TOPICS.target_pose in hint and TOPICS.camera not in hint
 
         with pytest.raises(InputError) as err:

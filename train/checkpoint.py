@@ -225,8 +225,7 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     buf = io.BytesIO()
     torch.save({"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **payload}, buf)
     try:
-        # atomic_write writes any bytes-like object: the buffer itself, no copy of a large checkpoint
-        atomic_write(path, cast(bytes, buf.getbuffer()), durable=True)
+        atomic_write(path, buf.getbuffer(), durable=True)  # the buffer itself: no copy of a large checkpoint
     except OSError as err:
         raise fs_error(path, err, "cannot write the checkpoint") from err
 

@@ -64,6 +64,46 @@ def _iou(a: np.ndarray, b: np.ndarray, crowd: bool) -> float:
 
 
 @numba.njit(cache=True)
+def _match_darknet(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, thresholds: np.ndarray,
+                   taken: np.ndarray, flags: np.ndarray) -> None:
+    """Darknet / VOC: the detection's best-IoU truth, a TP where it clears a threshold and is still free."""
+    best = 0
+    for k in range(1, ious.shape[0]):
+        if ious[k] > ious[best]:
+            best = k
+    g = g0 + best
+    for t in range(thresholds.shape[0]):
+        if ious[best] > thresholds[t]:
+            if gt_ignored[g]:
+                flags[t, d] = DROPPED
+            elif not taken[t, g]:
+                taken[t, g] = True
+                flags[t, d] = TP
+
+
+@numba.njit(cache=True)
+def _match_coco(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, thresholds: np.ndarray,
+                taken: np.ndarray, flags: np.ndarray) -> None:
+    """COCO: per threshold, the best free truth, preferring regular over ignored truth (pycocotools' loop)."""
+    g1 = g0 + ious.shape[0]
+    for t in range(thresholds.shape[0]):
+        iou = min(thresholds[t], 1 - 1e-10)
+        m = -1
+        for g in range(g0, g1):
+            if taken[t, g] and not gt_ignored[g]:
+                continue
+            if m > -1 and not gt_ignored[m] and gt_ignored[g]:
+                break
+            if ious[g - g0] < iou:
+                continue
+            iou = ious[g - g0]
+            m = g
+        if m > -1:
+            taken[t, m] = True
+            flags[t, d] = DROPPED if gt_ignored[m] else TP
+
+
+@numba.njit(cache=True)
 def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.ndarray, gt_ignored: np.ndarray,
                   gt_start: np.ndarray, gt_end: np.ndarray, thresholds: np.ndarray, coco: bool) -> np.ndarray:
     """Flags (T, N) of detections sorted by (image, score desc); ground truth sorted by image (ignored last)."""
@@ -78,35 +118,10 @@ def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.nda
         ious = np.empty(g1 - g0)
         for g in range(g0, g1):
             ious[g - g0] = _iou(det_boxes[d], gt_boxes[g], coco and gt_ignored[g])
-        if not coco:
-            best = 0
-            for k in range(1, g1 - g0):
-                if ious[k] > ious[best]:
-                    best = k
-            for t in range(t_count):
-                if ious[best] > thresholds[t]:
-                    g = g0 + best
-                    if gt_ignored[g]:
-                        flags[t, d] = DROPPED
-                    elif not taken[t, g]:
-                        taken[t, g] = True
-                        flags[t, d] = TP
-            continue
-        for t in range(t_count):
-            iou = min(thresholds[t], 1 - 1e-10)
-            m = -1
-            for g in range(g0, g1):
-                if taken[t, g] and not gt_ignored[g]:
-                    continue
-                if m > -1 and not gt_ignored[m] and gt_ignored[g]:
-                    break
-                if ious[g - g0] < iou:
-                    continue
-                iou = ious[g - g0]
-                m = g
-            if m > -1:
-                taken[t, m] = True
-                flags[t, d] = DROPPED if gt_ignored[m] else TP
+        if coco:
+            _match_coco(ious, d, g0, gt_ignored, thresholds, taken, flags)
+        else:
+            _match_darknet(ious, d, g0, gt_ignored, thresholds, taken, flags)
     return flags
 
 

@@ -11,15 +11,15 @@ guard.
 
 from __future__ import annotations
 
+import os
 import signal
-import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from fusion_data.errors import Interrupted
+from fusion_data.processes import sigterm_raises, stop_processes, worker_start
 
 if TYPE_CHECKING:
     from concurrent.futures import ProcessPoolExecutor
@@ -28,6 +28,9 @@ if TYPE_CHECKING:
     from fusion_train.trainer import TrainSummary
 
 Say = Callable[[str], None]
+
+#: Seconds a stopped training process has to save what it keeps before it is killed.
+STOP_GRACE_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -82,23 +85,6 @@ def train_jobs(jobs: list[TrainJob], model_cfg: ModelConfig, cfg: TrainConfig, d
     return [JobResult(job, summaries.get(job)) for job in jobs]
 
 
-@contextmanager
-def sigterm_raises() -> Iterator[None]:
-    """Within, SIGTERM raises KeyboardInterrupt as Ctrl-C does (in the main thread; elsewhere nothing changes)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-
 def _finished_before(job: TrainJob, epochs: int) -> bool:
     """Whether the job's run holds a last.pt of at least ``epochs`` epochs."""
     from fusion_train.checkpoint import load_checkpoint
@@ -128,16 +114,16 @@ def _train_in_processes(todo: list[TrainJob], model_cfg: ModelConfig, cfg: Train
     threads = max(1, cpus // processes)
     say(f"      {len(todo)} models, {processes} at a time, {threads} thread{'s' * (threads > 1)} each")
     cpu_cfg = cfg.model_copy(update={"workers": 0})
+    before = set(multiprocessing.active_children())
     pool = _pool(processes, threads)
     summaries: dict[TrainJob, TrainSummary] = {}
     try:
-        futures = {pool.submit(_train_one, job, model_cfg, cpu_cfg, device, False): job for job in todo}
+        futures = {pool.submit(_train_in_worker, job, model_cfg, cpu_cfg, device): job for job in todo}
         for future in as_completed(futures):
             summaries[futures[future]] = _finished(futures[future], future.result(), say)
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
-        for child in multiprocessing.active_children():
-            child.terminate()
+        stop_processes(set(multiprocessing.active_children()) - before, grace_s=STOP_GRACE_S)
         raise
     pool.shutdown()
     return summaries
@@ -153,19 +139,13 @@ def _pool(processes: int, threads: int) -> ProcessPoolExecutor:
     from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_training_process, initargs=(threads,))
+                               initializer=_training_process, initargs=(os.getpid(), threads))
 
 
-def _training_process(threads: int) -> None:
-    """Set up a training process of the pool: its share of the cores; Ctrl-C is the parent's (it terminates the
-    pool), and on Linux the process ends when the parent dies."""
-    import sys
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+def _training_process(parent: int, threads: int) -> None:
+    """Set up a training process of the pool: its share of the cores; Ctrl-C is the parent's (it stops the
+    pool), and the process stops as on SIGTERM when the parent dies (:func:`fusion_data.processes.worker_start`)."""
+    worker_start(parent, on_parent_death=signal.SIGTERM)
     import cv2
     import torch
 
@@ -180,3 +160,15 @@ def _train_one(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: 
 
     return train(job.dataset, job.modality, model_cfg, cfg, job.run, device=device,
                  resume=(job.run / "last.pt").is_file(), progress=progress, say=lambda _: None)
+
+
+def _train_in_worker(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: str) -> TrainSummary:
+    """:func:`_train_one` in a pool process; stopped (SIGTERM from the parent), the process ends, not only the job.
+
+    The trainer has saved what it keeps by the time it raises; a process that went back to the pool would wait
+    for work that never comes, until the parent kills it.
+    """
+    try:
+        return _train_one(job, model_cfg, cfg, device, False)
+    except (KeyboardInterrupt, Interrupted):
+        os._exit(128 + signal.SIGTERM)

@@ -56,6 +56,7 @@ from torch import nn
 
 from fusion_data.errors import ConfigError, InputError, Interrupted, StateError
 from fusion_data.files import atomic_write, check_out_dir, fs_error, yaml_dump
+from fusion_data.processes import sigterm_raises
 
 __all__ = ["RunState", "TrainOptions", "TrainSummary", "Trainer", "available_cpus", "resolve_device", "train",
            "validate"]
@@ -150,7 +151,7 @@ class Trainer:
         Raises:
             Interrupted: Ctrl-C or SIGTERM; the message says what ``last.pt`` holds.
         """
-        with _sigterm_interrupts():
+        with sigterm_raises():
             try:
                 self.setup()
                 return self.fit()
@@ -485,26 +486,6 @@ def validate(model: nn.Module, data: DetectionDataset, cfg: TrainConfig, amp: bo
     finally:
         model.train(was_training)
     return mean_ap(dets, [truths(data, i) for i in range(len(data))], len(data.ds.classes), 0.5)[0]
-
-
-@contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
-    """SIGTERM stops the run as Ctrl-C does (a KeyboardInterrupt), so it ends saying what was kept.
-
-    Only in the main thread (the only one that may set signal handlers); the previous handler comes back after.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
 
 
 @contextmanager

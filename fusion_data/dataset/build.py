@@ -35,7 +35,7 @@ from fusion_data.dataset.lock import BuildLock
 from fusion_data.dataset.manifest import Entry, assign_splits
 from fusion_data.dataset.output import Plan, decide, fingerprint, prepare
 from fusion_data.dataset.parts import done_path, done_rows, part_path
-from fusion_data.dataset.pool import run_jobs, sigterm_interrupts
+from fusion_data.dataset.pool import run_jobs
 from fusion_data.dataset.runner import run_job
 from fusion_data.dataset.sidecar import truth_path
 from fusion_data.dataset.skips import SKIP_REASONS
@@ -43,6 +43,7 @@ from fusion_data.dataset.topics import job_topics
 from fusion_data.errors import InputError, Interrupted
 from fusion_data.files import check_out_dir
 from fusion_data.ingest.recording import Recording, recording_name
+from fusion_data.processes import sigterm_raises
 from fusion_data.rig import Rig
 
 __all__ = ["SKIP_REASONS", "BuildSummary", "Job", "JobResult", "build_dataset", "run_job"]
@@ -68,7 +69,7 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
     if decide(out, digest, resume, overwrite) is Plan.COMPLETE:
         say(f"  {out}: already complete")
         return read_summary(out)
-    with BuildLock(out), sigterm_interrupts():
+    with BuildLock(out), sigterm_raises():
         plan = decide(out, digest, resume, overwrite, locked=True)  # again: nobody else can change it now
         if plan is Plan.COMPLETE:
             return read_summary(out)

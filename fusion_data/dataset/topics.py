@@ -1,9 +1,8 @@
 """Which topics of a recording a build reads: camera, LiDAR, poses and (automatic labels) the target's poses.
 
-Every role's topic is checked by message type before anything is written, and
-every problem is named at once (with the recording's topics, those of a right
-type, and the damage a cut file showed), so that one run shows all a rig file
-needs.
+Every role's topic is checked by message type before anything is written
+(:meth:`Recording.check_topics`: every problem at once, with the recording's
+topics, those of a right type, and the damage a cut file showed).
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.errors import InputError
 from fusion_data.ingest.decode import CAMERA_TYPES, LIDAR_TYPES, POSE_TYPES
 from fusion_data.ingest.recording import Recording, TopicInfo
 from fusion_data.rig import Rig
@@ -42,7 +40,7 @@ def camera_topic(rec: Recording, rig: Rig) -> str:
 def require_camera(rec: Recording, rig: Rig) -> str:
     """The camera topic, checked (see :func:`job_topics`)."""
     topic = camera_topic(rec, rig)
-    _raise_problems(rec, [p for p in [_problem(rec, "camera", topic, CAMERA_TYPES)] if p])
+    rec.check_topics([("camera", topic, CAMERA_TYPES)])
     return topic
 
 
@@ -57,26 +55,6 @@ def job_topics(rec: Recording, rig: Rig, cfg: BuildConfig) -> JobTopics:
              ("pose", rig.topics.pose, POSE_TYPES)]
     if cfg.labels.source == "topic":
         roles.append(("target pose", cfg.labels.topic or "", POSE_TYPES))
-    _raise_problems(rec, [p for role, topic, types in roles if (p := _problem(rec, role, topic, types))])
+    rec.check_topics(roles)
     target = rec.topics[cfg.labels.topic] if cfg.labels.source == "topic" and cfg.labels.topic else None
     return JobTopics(roles[0][1], rec.topics[rig.topics.lidar], rec.topics[rig.topics.pose], target)
-
-
-def _problem(rec: Recording, role: str, topic: str, types: tuple[str, ...]) -> str | None:
-    """What is wrong with ``topic`` for ``role`` (with the topics of a right type), or None."""
-    info = rec.topics.get(topic)
-    if info is not None and info.msgtype in types:
-        return None
-    right = [t for t, i in sorted(rec.topics.items()) if i.msgtype in types]
-    hint = f"topics of a right type: {', '.join(right)}" if right else f"none has a type of {', '.join(types)}"
-    if info is None:
-        return f"{role} topic {topic!r} is not in the recording ({hint})"
-    return f"{role} topic {topic!r} is {info.msgtype}, expected one of {', '.join(types)} ({hint})"
-
-
-def _raise_problems(rec: Recording, problems: list[str]) -> None:
-    if not problems:
-        return
-    listing = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(rec.topics.items())) or "none"
-    damage = "".join(f"; the recording is damaged: {d}" for d in rec.damage)
-    raise InputError(f"{rec.where}: {'; '.join(problems)}; recording topics: {listing}{damage}")

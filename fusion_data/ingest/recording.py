@@ -400,24 +400,36 @@ class Recording:
             src.close()
 
     def require(self, role: str, topic: str, types: Iterable[str]) -> TopicInfo:
-        """The topic for ``role``, checked against the allowed message types.
+        """The topic for ``role``, checked against the allowed message types (see :meth:`check_topics`)."""
+        self.check_topics([(role, topic, tuple(types))])
+        return self.topics[topic]
+
+    def check_topics(self, roles: Iterable[tuple[str, str, tuple[str, ...]]]) -> None:
+        """Check each (role, topic, allowed message types) and name every problem at once.
 
         Raises:
-            InputError: the topic is missing or has another type; the message
-                lists the recording's topics and suggests those of a right type.
+            InputError: one or more topics are missing or of another type: all
+                of them, the topics of a right type, the recording's topics,
+                and the damage a cut file showed, so one run shows all a rig
+                file needs.
         """
-        types = tuple(types)
+        problems = [p for role, topic, types in roles if (p := self._topic_problem(role, topic, types))]
+        if not problems:
+            return
+        listing = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(self.topics.items())) or "none"
+        damage = "".join(f"; the recording is damaged: {d}" for d in self.damage)
+        raise InputError(f"{self.where}: {'; '.join(problems)}; recording topics: {listing}{damage}")
+
+    def _topic_problem(self, role: str, topic: str, types: tuple[str, ...]) -> str | None:
+        """What is wrong with ``topic`` for ``role`` (with the topics of a right type), or None."""
         info = self.topics.get(topic)
         if info is not None and info.msgtype in types:
-            return info
-        listing = ", ".join(f"{t} [{i.msgtype}]" for t, i in sorted(self.topics.items()))
+            return None
         right = [t for t, i in sorted(self.topics.items()) if i.msgtype in types]
-        hint = f"; topics of a right type: {', '.join(right)}" if right else f"; none has a type of {', '.join(types)}"
+        hint = f"topics of a right type: {', '.join(right)}" if right else f"none has a type of {', '.join(types)}"
         if info is None:
-            raise InputError(f"{self.where}: {role} topic {topic!r} is not in the recording{hint} "
-                             f"(recording topics: {listing})")
-        raise InputError(f"{self.where}: {role} topic {topic!r} is {info.msgtype}, expected one of "
-                         f"{', '.join(types)}{hint}")
+            return f"{role} topic {topic!r} is not in the recording ({hint})"
+        return f"{role} topic {topic!r} is {info.msgtype}, expected one of {', '.join(types)} ({hint})"
 
     def messages(self, topics: Iterable[str], start_ns: int | None = None,
                  stop_ns: int | None = None) -> Iterator[RawMessage]:

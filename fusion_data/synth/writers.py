@@ -27,9 +27,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from fusion_data.ingest.typestore import Profile, typestore
-
-#: Recording formats ``fusion synth --format`` writes.
-FORMATS = ("bag", "mcap", "db3", "mcap-ros1")
+from fusion_data.synth.config import Format
 
 _ZERO = QosTime(0, 0)
 _QOS_SENSOR = Qos(QosHistory.KEEP_LAST, 5, QosReliability.BEST_EFFORT, QosDurability.VOLATILE,
@@ -150,8 +148,8 @@ class McapRos1Writer:
         self._file.close()
 
 
-def open_writer(fmt: str, path: Path, compression: str = "none") -> RecordingWriter:
-    """A writer for ``fmt`` (one of :data:`FORMATS`) creating ``path``."""
+def open_writer(fmt: Format, path: Path, compression: str = "none") -> RecordingWriter:
+    """A writer for ``fmt`` (:data:`fusion_data.synth.config.Format`) creating ``path``."""
     if fmt == "bag":
         return Ros1BagWriter(path, compression)
     if fmt in ("mcap", "db3"):
