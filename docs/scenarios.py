@@ -18,13 +18,13 @@ import cv2
 import numpy as np
 from rosbags.highlevel import AnyReader
 
+from fusion_data.dataset.sidecar import load_truth
 from fusion_data.ingest.typestore import typestore
 from fusion_data.preprocess.geometry import invert, quat_to_rot
 from fusion_data.rig import load_rig
 from fusion_data.subsets import SUBSETS
 from fusion_data.synth.config import SynthConfig
 from fusion_data.synth.recorder import synthesize
-from fusion_data.synth.truth import load_truth
 
 
 def _stamp(msg) -> int:

@@ -88,10 +88,9 @@ def check_compatible(runner: Runner, ds: Dataset) -> None:
 
 def dataset_identity(ds: Dataset, split: str) -> DatasetIdentity:
     """Path, fingerprint, split and the build settings that label a Table III column."""
-    build = ds.meta.get("build", {}) or {}
-    return DatasetIdentity(path=str(ds.root.resolve()), name=ds.root.name, fingerprint=ds.meta.get("fingerprint"),
-                           split=split, method=build.get("method"), gamma=build.get("gamma"),
-                           kernel=build.get("kernel"), k=build.get("k"), classes=ds.classes)
+    whole = ds.identity()
+    return DatasetIdentity(split=split, **{key: whole[key] for key in (
+        "path", "name", "fingerprint", "method", "gamma", "kernel", "k", "classes")})
 
 
 def _select(ds: Dataset, settings: EvalSettings) -> list[SampleRow]:

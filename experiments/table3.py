@@ -39,7 +39,8 @@ SIZES = {
     "cpu": load_preset("default").replace(name="table3-cpu", seconds={"train": 40.0, "val": 6.0, "test": 16.0},
                                           epochs=24),
     "gpu": load_preset("full").replace(name="table3-gpu"),
-    "smoke": load_preset("quick").replace(name="table3-smoke"),  # a minute: the tests' check that the script runs
+    # the tests' check that the script runs: the quick demo's data, one epoch per model
+    "smoke": load_preset("quick").replace(name="table3-smoke", epochs=1, val_every=1),
 }
 BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
           "gamma=1": ("discretized", 1.0)}

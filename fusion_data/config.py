@@ -22,7 +22,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
 from fusion_data.errors import ConfigError
-from fusion_data.files import os_error_cause
+from fusion_data.files import os_error_cause, yaml_dump
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -130,7 +130,7 @@ def load_model(model: type[M], path: str | Path) -> M:
 
 def dump_yaml(model: BaseModel) -> str:
     """The resolved config as YAML (loads back to an equal model)."""
-    return yaml.safe_dump(model.model_dump(mode="json"), sort_keys=False, default_flow_style=None)
+    return yaml_dump(model.model_dump(mode="json"), flow_leaves=True)
 
 
 def preset_names(kind: str) -> list[str]:

@@ -71,11 +71,14 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> tuple[str, int]:
     return h.hexdigest(), size
 
 
-def yaml_dump(data: Any) -> str:
-    """Plain YAML of a value, dicts in their own key order (the one dumper of the project)."""
+def yaml_dump(data: Any, flow_leaves: bool = False) -> str:
+    """Plain YAML of a value, dicts in their own key order (the one dumper of the project).
+
+    ``flow_leaves`` writes lists of scalars on one line (``[512, 512]``), as resolved configs are shown.
+    """
     import yaml
 
-    return yaml.safe_dump(data, sort_keys=False)
+    return yaml.safe_dump(data, sort_keys=False, default_flow_style=None if flow_leaves else False)
 
 
 def os_error_cause(err: OSError) -> str:

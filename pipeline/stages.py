@@ -89,9 +89,9 @@ class Evaluated:
 
 def synthesise(folder: Path, preset: DemoPreset, progress: bool = False) -> Synthesised:
     """Write the recordings of :func:`~fusion_pipeline.plan.recording_plan` that are missing into ``folder``."""
+    from fusion_data.dataset.sidecar import truth_path
     from fusion_data.synth.config import SynthConfig
     from fusion_data.synth.recorder import synthesize
-    from fusion_data.synth.truth import truth_path
 
     folder.mkdir(parents=True, exist_ok=True)
     recordings, written = [], 0

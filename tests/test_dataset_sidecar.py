@@ -53,8 +53,7 @@ def test_a_missing_sidecar_is_named(tmp_path):
         load_truth(tmp_path / "none.truth.json")
 
 
-def test_the_synthetic_world_writes_the_same_format():
-    from fusion_data.synth import truth
-
-    assert truth.load_truth is sidecar.load_truth and truth.truth_path is sidecar.truth_path
-    assert truth.TRUTH_FORMAT == TRUTH_FORMAT and truth.BOX_CONVENTION == BOX_CONVENTION
+def test_the_synthetic_world_writes_the_format_the_build_reads(recording):
+    rec = recording(duration_s=0.5)
+    doc = sidecar.load_truth(sidecar.truth_path(rec.path))  # the schema is checked on reading
+    assert doc["format"] == TRUTH_FORMAT and doc["box_convention"] == BOX_CONVENTION and doc["frames"]

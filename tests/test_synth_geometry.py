@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from readback import read_messages
 
+from fusion_data.dataset.sidecar import load_truth
 from fusion_data.rig import load_rig
-from fusion_data.synth.truth import load_truth
 
 RIG = load_rig("bit-mid40-zed2")
 T_CAM_LIDAR = RIG.extrinsics.T_cam_lidar.matrix()

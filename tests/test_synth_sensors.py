@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from readback import read_messages
 
+from fusion_data.dataset.sidecar import load_truth
 from fusion_data.rig import load_rig
 from fusion_data.subsets import SUBSETS
-from fusion_data.synth.truth import load_truth
 
 RIG = load_rig("bit-mid40-zed2")
 

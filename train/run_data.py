@@ -59,10 +59,9 @@ class RunData:
 
     def identity(self) -> dict:
         """What a checkpoint records about the dataset (a resumed run must find the same fingerprint)."""
-        ds = self.ds
-        return {"path": str(ds.root.resolve()), "fingerprint": str(ds.meta.get("fingerprint", "")),
-                "classes": ds.classes, "channels": list(ds.meta.get("channels", [])),
-                "image_size": [ds.width, ds.height]}
+        whole = self.ds.identity()
+        return {"path": whole["path"], "fingerprint": str(whole["fingerprint"] or ""), "classes": whole["classes"],
+                "channels": whole["channels"], "image_size": whole["image_size"]}
 
     def normalization(self, modality: Modality) -> Normalization:
         """The XYZ scales of the training split (none for an RGB model)."""

@@ -11,6 +11,7 @@ import csv
 import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -124,6 +125,15 @@ class Dataset:
                              int(r["xyz_pixels"]), int(r["n_boxes"]), r["rgb"], r["xyz"], r["label"])
         except ValueError as err:
             raise InputError(f"{where}: a value that is not an integer ({err})") from err
+
+    def identity(self) -> dict[str, Any]:
+        """What outputs made from this dataset record of it (checkpoints, results): where it is, which
+        build it holds (the fingerprint), its classes, channels and image size, and the build settings."""
+        build = self.meta.get("build", {}) or {}
+        return {"path": str(self.root.resolve()), "name": self.root.name, "fingerprint": self.meta.get("fingerprint"),
+                "classes": self.classes, "channels": list(self.meta.get("channels", [])),
+                "image_size": [self.width, self.height],
+                **{key: build.get(key) for key in ("method", "gamma", "kernel", "k")}}
 
     def __len__(self) -> int:
         return len(self.rows)

@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from fusion_data.dataset.sidecar import BOX_CONVENTION, TRUTH_FORMAT, TRUTH_VERSION, truth_path
 from fusion_data.errors import InputError, StateError
 from fusion_data.files import check_out_dir, fs_error, os_error_cause
 from fusion_data.preprocess.geometry import invert, rot_to_quat
@@ -41,14 +42,7 @@ from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.encode import CUSTOM_POINT_ROS1, LIVOX_PC2_DTYPE, MessageEncoder
 from fusion_data.synth.lidar import Mid40
 from fusion_data.synth.scene import Scene
-from fusion_data.synth.truth import (
-    BOX_CONVENTION,
-    CLASSES,
-    TRUTH_FORMAT,
-    TRUTH_VERSION,
-    TruthRecorder,
-    truth_path,
-)
+from fusion_data.synth.truth import CLASSES, TruthRecorder
 from fusion_data.synth.world import build_world
 from fusion_data.synth.writers import open_writer, profile_of
 

@@ -21,14 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion_data.dataset.sidecar import (
-    BOX_CONVENTION,
-    TRUTH_FORMAT,
-    TRUTH_VERSION,
-    load_truth,
-    truth_path,
-    write_truth,
-)
+from fusion_data.dataset.sidecar import write_truth
 from fusion_data.synth.camera import (
     SUPERSAMPLE,
     CameraSim,
@@ -42,9 +35,6 @@ from fusion_data.synth.camera import (
 from fusion_data.synth.shapes import INTERSECT, Shape
 
 #: the sidecar's names, importable from here too (the recorder and older scripts take them from this module)
-__all__ = ["BOX_CONVENTION", "CLASSES", "TRUTH_FORMAT", "TRUTH_VERSION", "TruthRecorder", "load_truth",
-           "truth_path"]
-
 #: the synthetic world's classes; an object's ``class_id`` indexes this tuple
 CLASSES = ("target", "distractor")
 
