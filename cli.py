@@ -394,7 +394,7 @@ def export_(
 @app.command()
 def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder (a stopped demo continues here)."),
-    quick: bool = typer.Option(False, "--quick", help="The smoke path: a tiny run in under a minute."),
+    quick: bool = typer.Option(False, "--quick", help="The smoke path: a tiny run in about a minute."),
     full: bool = typer.Option(False, "--full", help="The paper's settings: full model, 512x512 (for a GPU)."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
 ) -> None:
