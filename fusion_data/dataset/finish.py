@@ -20,10 +20,10 @@ from pathlib import Path
 import yaml
 
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.dataset.format import CHANNELS, FORMAT_VERSION, SAMPLE_COLUMNS, SPLITS, XYZ_ENCODING
+from fusion_data.dataset.format import CHANNELS, FORMAT_VERSION, SAMPLE_COLUMNS, SPLITS, XYZ_ENCODING, SampleRow
 from fusion_data.dataset.jobs import Job, JobResult
 from fusion_data.dataset.manifest import Entry
-from fusion_data.dataset.parts import BUILD_DIR, SampleRow, done_rows, part_path
+from fusion_data.dataset.parts import BUILD_DIR, done_rows, part_path
 from fusion_data.dataset.skips import SKIP_REASONS
 from fusion_data.errors import InputError, StateError
 from fusion_data.files import atomic_write, fs_error, sha256_file, yaml_dump

@@ -23,6 +23,7 @@ import hashlib
 import re
 import struct
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -36,8 +37,32 @@ CHANNELS = ("R", "G", "B", "X", "Y", "Z")
 XYZ_SCALE_M = 0.01
 XYZ_OFFSET = 32768
 SPLITS = ("train", "val", "test")
-SAMPLE_COLUMNS = ("id", "split", "subset", "source", "stamp_ns", "n_points", "xyz_pixels", "n_boxes",
-                  "rgb", "xyz", "label")
+
+
+class SampleRow(NamedTuple):
+    """One row of samples.csv (the fields are its columns, in order): what the build writes and the reader reads."""
+
+    id: str
+    split: str
+    subset: str
+    source: str
+    stamp_ns: int
+    n_points: int
+    xyz_pixels: int
+    n_boxes: int
+    rgb: str
+    xyz: str
+    label: str
+
+    @classmethod
+    def from_csv(cls, fields: list[str]) -> SampleRow:
+        """A row as csv reads it (every field text)."""
+        sid, split, subset, source, stamp, n_points, xyz_pixels, n_boxes, rgb, xyz, label = fields
+        return cls(sid, split, subset, source, int(stamp), int(n_points), int(xyz_pixels), int(n_boxes), rgb, xyz,
+                   label)
+
+
+SAMPLE_COLUMNS = SampleRow._fields
 XYZ_ENCODING = {
     "png_channels": ["X", "Y", "Z"],
     "scale_m": XYZ_SCALE_M,

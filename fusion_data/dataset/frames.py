@@ -15,11 +15,10 @@ import cv2
 import numpy as np
 
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.dataset.format import SPLITS, sample_id
+from fusion_data.dataset.format import SPLITS, SampleRow, sample_id
 from fusion_data.dataset.jobs import Job, JobResult
 from fusion_data.dataset.label_sources import LabelQuery, LabelSource
 from fusion_data.dataset.labels import to_yolo_lines
-from fusion_data.dataset.parts import SampleRow
 from fusion_data.dataset.skips import Skip
 from fusion_data.dataset.sync import FrameSync
 from fusion_data.dataset.topics import JobTopics

@@ -12,32 +12,12 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
-from typing import NamedTuple
+
+from fusion_data.dataset.format import SampleRow
 
 BUILD_DIR = ".build"
 
 
-class SampleRow(NamedTuple):
-    """One row of samples.csv (the fields are its columns, in order)."""
-
-    id: str
-    split: str
-    subset: str
-    source: str
-    stamp_ns: int
-    n_points: int
-    xyz_pixels: int
-    n_boxes: int
-    rgb: str
-    xyz: str
-    label: str
-
-    @classmethod
-    def from_csv(cls, fields: list[str]) -> SampleRow:
-        """A row as csv reads it (every field text)."""
-        sid, split, subset, source, stamp, n_points, xyz_pixels, n_boxes, rgb, xyz, label = fields
-        return cls(sid, split, subset, source, int(stamp), int(n_points), int(xyz_pixels), int(n_boxes), rgb, xyz,
-                   label)
 
 
 def parts_dir(out: Path) -> Path:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import yaml
 
-from fusion_data.dataset.format import FORMAT_VERSION, SAMPLE_COLUMNS, decode_xyz, read_png
+from fusion_data.dataset.format import FORMAT_VERSION, SAMPLE_COLUMNS, SampleRow, decode_xyz, read_png
 from fusion_data.dataset.labels import Box, parse_yolo
 from fusion_data.errors import InputError
 from fusion_data.files import fs_error
@@ -40,23 +40,6 @@ def read_text(path: Path, what: str) -> str:
     except UnicodeDecodeError as err:
         bad = data[err.start:err.start + 1]
         raise InputError(f"{path}: the {what} is not UTF-8 text (byte {err.start} is {bad!r})") from err
-
-
-@dataclass(frozen=True)
-class SampleRow:
-    """One row of samples.csv."""
-
-    id: str
-    split: str
-    subset: str
-    source: str
-    stamp_ns: int
-    n_points: int
-    xyz_pixels: int
-    n_boxes: int
-    rgb: str
-    xyz: str
-    label: str
 
 
 @dataclass
