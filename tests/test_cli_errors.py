@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from faults import FullDiskFile
 
 from fusion_data import files
 from fusion_data.errors import Interrupted
@@ -96,23 +97,6 @@ def _tiny_dataset(root: Path) -> Path:
     return root
 
 
-class _FullDiskFile:
-    """A file object whose writes fail as on a full disk (after a few bytes)."""
-
-    def __init__(self, f):
-        self.f = f
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.f.close()
-
-    def write(self, data):
-        self.f.write(data[:3])
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self.f.name)
-
-
 @pytest.fixture
 def full_disk(monkeypatch):
     """Every atomic write of the project fails with ENOSPC (its temporary file is created, then the disk is full)."""
@@ -120,7 +104,7 @@ def full_disk(monkeypatch):
 
     def fake_open(path, mode="r", *args, **kwargs):
         f = real_open(path, mode, *args, **kwargs)
-        return _FullDiskFile(f) if "w" in mode else f
+        return FullDiskFile(f) if "w" in mode else f
 
     monkeypatch.setattr(files, "open", fake_open, raising=False)
 

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from faults import FullDiskFile
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -273,26 +274,11 @@ def test_write_png_replaces_and_leaves_no_temporary(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["f.png"]
 
 
-class _FullDisk:
-    def __init__(self, f):
-        self.f = f
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.f.close()
-
-    def write(self, data):
-        self.f.write(data[:3])
-        raise OSError(28, "No space left on device")
-
-
 def test_write_png_on_a_full_disk_keeps_the_old_file_and_no_temporary(tmp_path, monkeypatch):
     p = tmp_path / "f.png"
     p.write_bytes(b"old")
     real_open = open
-    monkeypatch.setattr(files, "open", lambda *a, **k: _FullDisk(real_open(*a, **k)), raising=False)
+    monkeypatch.setattr(files, "open", lambda *a, **k: FullDiskFile(real_open(*a, **k)), raising=False)
     with pytest.raises(OSError, match="No space"):
         write_png(p, np.zeros((4, 5, 3), np.uint8))
     assert p.read_bytes() == b"old"
