@@ -628,7 +628,19 @@ def main() -> None:
         import signal
 
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # stopped and said so: a late Ctrl-C must not change that
+        _forget_caught_interrupt()
     sys.exit(status)
+
+
+def _forget_caught_interrupt() -> None:
+    """Make the interpreter exit with our status after a Ctrl-C that :func:`run` caught and reported.
+
+    CPython remembers a KeyboardInterrupt that escapes code evaluated from a source string (rosbags
+    generates its serialisers with ``exec`` of a string, so a Ctrl-C often lands there) and, at exit,
+    kills the process with SIGINT even when the interrupt was caught further up. Every evaluation of a
+    source string clears that mark first, so evaluating an empty one leaves the status to ``sys.exit``.
+    """
+    exec("")  # an empty source string, evaluated for its side effect on the interpreter
 
 
 if __name__ == "__main__":

@@ -59,6 +59,35 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
 
 
+@contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Within, Ctrl-C and SIGTERM wait: a signal that arrives is delivered when the block ends.
+
+    For work that must not be cut in the middle by an exception it cannot pass on (numba's compiler calls
+    back into Python through ctypes, which prints and drops a KeyboardInterrupt raised there, so the
+    Ctrl-C would be lost). Only in the main thread; nested blocks defer to the outermost one.
+    """
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is _record:
+        yield
+        return
+    _arrived.clear()
+    previous = {s: signal.signal(s, _record) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        for arrived in dict.fromkeys(_arrived):
+            signal.raise_signal(arrived)  # now handled as it would have been without the block
+
+
+_arrived: list[int] = []
+
+
+def _record(signum: int, frame: object) -> None:
+    _arrived.append(signum)
+
+
 def stop_processes(processes: Iterable[BaseProcess], grace_s: float = 0.0) -> None:
     """Stop ``processes`` and wait until they are gone.
 

@@ -357,6 +357,26 @@ def test_ctrl_c_in_synth_leaves_nothing_and_exits_130(tmp_path):
     assert _snapshot(tmp_path) == before  # no recording, no sidecar, nothing staged
 
 
+_INTERRUPT_IN_SOURCE_STRING = """
+import sys
+from fusion_cli import cli
+def cut_in_generated_code():
+    exec("raise KeyboardInterrupt")  # where rosbags' generated serialisers are when a Ctrl-C lands
+cli.app.command("cut")(cut_in_generated_code)
+cli.app.command("other")(lambda: None)
+sys.argv = ["fusion", "cut"]
+cli.main()
+"""
+
+
+def test_ctrl_c_caught_in_generated_code_still_exits_130(tmp_path):
+    """Run as ``python -m``, CPython would kill the process with SIGINT at exit after the CLI reported the stop."""
+    (tmp_path / "cut_probe.py").write_text(_INTERRUPT_IN_SOURCE_STRING, encoding="utf-8")
+    proc = subprocess.run([sys.executable, "-m", "cut_probe"], cwd=tmp_path, env=ENV,
+                          capture_output=True, text=True, timeout=120)
+    assert _one_error_line(proc.returncode, proc.stderr, "fusion: interrupted", 130) == "fusion: interrupted"
+
+
 def test_interrupted_job_says_what_was_kept_and_exits_130(tmp_path, monkeypatch, in_process):
     from fusion_data.dataset import inspect
 

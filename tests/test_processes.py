@@ -86,3 +86,35 @@ def test_sigterm_raises_keyboard_interrupt_inside_and_restores_the_handler():
         os.kill(os.getpid(), signal.SIGTERM)
         time.sleep(5)  # the handler raises before this ends
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_interrupts_deferred_delivers_a_ctrl_c_when_the_block_ends():
+    from fusion_data.processes import interrupts_deferred
+
+    done = []
+    with pytest.raises(KeyboardInterrupt), interrupts_deferred():
+        signal.raise_signal(signal.SIGINT)
+        time.sleep(0.01)  # the handler has run by now: it must only have taken note
+        done.append("block")
+    assert done == ["block"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_interrupts_deferred_restores_handlers_and_nests():
+    from fusion_data.processes import interrupts_deferred
+
+    before = signal.getsignal(signal.SIGTERM)
+    with interrupts_deferred():
+        with interrupts_deferred():
+            pass
+        inner_handler = signal.getsignal(signal.SIGINT)
+    assert inner_handler is not signal.default_int_handler  # the inner block left the outer one's recorder
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_sigterm_in_a_deferred_block_raises_as_ctrl_c_after_it():
+    from fusion_data.processes import interrupts_deferred
+
+    with sigterm_raises(), pytest.raises(KeyboardInterrupt, match="SIGTERM"), interrupts_deferred():
+        signal.raise_signal(signal.SIGTERM)
+        time.sleep(0.01)

@@ -41,8 +41,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numba
 import numpy as np
+
+from fusion_data.compiled import kernel
 
 #: pycocotools' IoU thresholds (0.5:0.05:0.95) and recall points (0:0.01:1), built as it builds them.
 COCO_IOUS = np.linspace(0.5, 0.95, int(np.round((0.95 - 0.5) / 0.05)) + 1, endpoint=True)
@@ -50,7 +51,7 @@ COCO_RECALLS = np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1, en
 TP, FP, DROPPED = 1, 0, 2
 
 
-@numba.njit(cache=True)
+@kernel()
 def _iou(a: np.ndarray, b: np.ndarray, crowd: bool) -> float:
     """IoU of detection ``a`` and ground truth ``b``; of a crowd region: the share of ``a`` inside ``b``."""
     iw = min(a[2], b[2]) - max(a[0], b[0])
@@ -63,7 +64,7 @@ def _iou(a: np.ndarray, b: np.ndarray, crowd: bool) -> float:
     return inter / union if union > 0 else 0.0
 
 
-@numba.njit(cache=True)
+@kernel()
 def _match_darknet(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, thresholds: np.ndarray,
                    taken: np.ndarray, flags: np.ndarray) -> None:
     """Darknet / VOC: the detection's best-IoU truth, a TP where it clears a threshold and is still free."""
@@ -81,7 +82,7 @@ def _match_darknet(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, th
                 flags[t, d] = TP
 
 
-@numba.njit(cache=True)
+@kernel()
 def _match_coco(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, thresholds: np.ndarray,
                 taken: np.ndarray, flags: np.ndarray) -> None:
     """COCO: per threshold, the best free truth, preferring regular over ignored truth (pycocotools' loop)."""
@@ -103,7 +104,7 @@ def _match_coco(ious: np.ndarray, d: int, g0: int, gt_ignored: np.ndarray, thres
             flags[t, d] = DROPPED if gt_ignored[m] else TP
 
 
-@numba.njit(cache=True)
+@kernel()
 def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.ndarray, gt_ignored: np.ndarray,
                   gt_start: np.ndarray, gt_end: np.ndarray, thresholds: np.ndarray, coco: bool) -> np.ndarray:
     """Flags (T, N) of detections sorted by (image, score desc); ground truth sorted by image (ignored last)."""

@@ -20,9 +20,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
+from fusion_data.compiled import kernel
 from fusion_data.errors import InputError
 from fusion_data.preprocess.geometry import invert
 from fusion_data.preprocess.trajectory import Mode, PoseTrajectory
@@ -107,7 +107,7 @@ def accumulate(scans: Sequence[Scan], trajectory: PoseTrajectory, T_body_lidar: 
     return Accumulated(out[:kept], int(stamps[-1]), T_wl[-1], len(scans), {"nonfinite": nonfinite, "zero": zero})
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _transform(points, owner, T, out):
     """Move each valid point by the transform of its owner; returns (kept, non-finite, zero) counts."""
     kept = nonfinite = zero = 0

@@ -16,10 +16,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from fusion_data import camera_models
+from fusion_data.compiled import kernel
 from fusion_data.errors import ConfigError
 from fusion_data.rig import Camera as CameraConfig
 
@@ -148,7 +148,7 @@ class CameraModel:
         return (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height - 0.5)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _project(p, T, fx, fy, cx, cy, k, tang, fisheye, max_radius, uv, depth, valid):
     """Move points by T, divide by depth, apply the lens (radial k1..k3 over 1 + k4..k6 and tangential p1, p2,
     or the fisheye theta polynomial k1..k4), scale to pixels."""

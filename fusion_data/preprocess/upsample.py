@@ -31,8 +31,9 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-import numba
 import numpy as np
+
+from fusion_data.compiled import kernel
 
 Method = Literal["original", "reordered", "discretized"]
 METHODS: tuple[str, ...] = ("original", "reordered", "discretized")
@@ -131,7 +132,7 @@ def upsample(uv: np.ndarray, xyz: np.ndarray, width: int, height: int,
     return out, valid
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _inside(uv, xyz, width, height, half, keep):
     """Mark points that lie in the image with finite coordinates; return the pixel box
     (x0, y0, x1, y1, end exclusive) their windows reach, empty (0, 0, 0, 0) for none."""
@@ -150,7 +151,7 @@ def _inside(uv, xyz, width, height, half, keep):
     return max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _weights(xyz, keep, per_coordinate, absolute, weighted, kr):
     """K_r = (d / d_max)^(-1/2) (d_max over the kept points, d floored at KR_FLOOR_M) and K_r P_i,
     with P_i signed or |.|; the kernels add K_d times these."""
@@ -186,7 +187,7 @@ def kd_table(half: int, steps: int, cap: float) -> np.ndarray:
     return 1.0 / np.maximum(dist, cap)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@kernel(nogil=True, inline="always")
 def _add(cell, kd, a, b, i):
     """One point's share in one pixel: K_d K_r P into channels 0-2, K_d K_r into 3-5."""
     cell[0] += kd * a[i, 0]
@@ -197,7 +198,7 @@ def _add(cell, kd, a, b, i):
     cell[5] += kd * b[i, 2]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _scatter(uv, keep, a, b, half, cap, x0, y0, acc):
     """Point-centric: each point adds to the pixels of its window (acc covers pixels from x0, y0)."""
     height, width = acc.shape[0], acc.shape[1]
@@ -213,7 +214,7 @@ def _scatter(uv, keep, a, b, half, cap, x0, y0, acc):
                 _add(row[x], 1.0 / max(math.sqrt((x - u) * (x - u) + dy2), cap), a, b, i)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _scatter_table(uv, keep, a, b, half, steps, table, x0, y0, acc):
     """The scatter with positions rounded to 1/steps pixel and K_d read from ``table``."""
     height, width = acc.shape[0], acc.shape[1]
@@ -234,7 +235,7 @@ def _scatter_table(uv, keep, a, b, half, steps, table, x0, y0, acc):
                 _add(row[x], wrow[x - cu + half], a, b, i)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _gather(uv, row, col, a, b, half, cap, x0, y0, acc):
     """Pixel-centric: each pixel scans the points of its row band (points sorted by window row)."""
     height, width = acc.shape[0], acc.shape[1]
@@ -256,7 +257,7 @@ def _gather(uv, row, col, a, b, half, cap, x0, y0, acc):
                 _add(cell, 1.0 / max(math.sqrt((x - uv[i, 0]) ** 2 + (y - uv[i, 1]) ** 2), cap), a, b, i)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def _divide(acc, out, valid):
     """D = sum M / sum N where any window reached the pixel; 0 and invalid elsewhere."""
     for y in range(acc.shape[0]):

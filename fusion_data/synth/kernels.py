@@ -13,16 +13,16 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from fusion_data.compiled import kernel
 from fusion_data.synth.shapes import T_MIN
 
 KIND = {"box": 0, "cylinder": 1, "ellipsoid": 2}
 _INF = np.inf
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _box(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
          hx: float, hy: float, hz: float) -> float:
     tmin = -_INF
@@ -43,7 +43,7 @@ def _box(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
     return _INF
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _cylinder(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float, r: float, h: float) -> float:
     best = _INF
     a = dx * dx + dy * dy
@@ -66,7 +66,7 @@ def _cylinder(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float, 
     return best
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _ellipsoid(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
                a: float, b: float, c: float) -> float:
     px, py, pz = ox / a, oy / b, oz / c
@@ -81,7 +81,7 @@ def _ellipsoid(ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
     return t if t > T_MIN else _INF
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _hit(kind: int, ox: float, oy: float, oz: float, dx: float, dy: float, dz: float,
          s0: float, s1: float, s2: float) -> float:
     if kind == 0:
@@ -91,7 +91,7 @@ def _hit(kind: int, ox: float, oy: float, oz: float, dx: float, dy: float, dz: f
     return _ellipsoid(ox, oy, oz, dx, dy, dz, s0, s1, s2)
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def normal(kind: int, px: float, py: float, pz: float, s0: float, s1: float, s2: float):
     """Outward unit normal at a local surface point: box face, cylinder side or cap, ellipsoid gradient
     (the same choices as ``shapes.NORMAL``)."""
@@ -112,7 +112,7 @@ def normal(kind: int, px: float, py: float, pz: float, s0: float, s1: float, s2:
     return nx / n, ny / n, nz / n
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def depth_test(D: np.ndarray, r0: int, r1: int, c0: int, c1: int, o_l: np.ndarray, R: np.ndarray,
                size: np.ndarray, kind: int, depth: np.ndarray, index: np.ndarray, k: int,
                silhouette: np.ndarray, mark: bool) -> bool:
@@ -144,7 +144,7 @@ def depth_test(D: np.ndarray, r0: int, r1: int, c0: int, c1: int, o_l: np.ndarra
     return won
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def cast(o: np.ndarray, d: np.ndarray, kinds: np.ndarray, R: np.ndarray, t: np.ndarray, size: np.ndarray,
          radius: np.ndarray, ids: np.ndarray, best: np.ndarray, index: np.ndarray, cos_inc: np.ndarray) -> None:
     """First hits of rays (origins ``o``, unit directions ``d``, both (N, 3)) against shapes.

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from fusion_data.compiled import kernel
 from fusion_data.synth.kernels import normal
 
 #: Texture codes of :class:`~fusion_data.synth.shapes.Material` names.
@@ -45,7 +45,7 @@ def pack_lighting(light: object) -> np.ndarray:
     ]).astype(np.float64)
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _hash01(ix: int, iy: int, iz: int, seed: int) -> float:
     """Pseudo-random value in [0, 1) for an integer lattice point (32-bit integer hash)."""
     m = 0xFFFFFFFF
@@ -59,7 +59,7 @@ def _hash01(ix: int, iy: int, iz: int, seed: int) -> float:
     return h / 4294967296.0
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _noise(img: np.ndarray, u: float, v: float, offset: int) -> float:
     size = img.shape[0]
     shift = (offset * 7919) % (size * size)
@@ -68,7 +68,7 @@ def _noise(img: np.ndarray, u: float, v: float, offset: int) -> float:
     return img[iv, iu]
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _pattern(tex: int, kind: int, px: float, py: float, pz: float, nx: float, ny: float, nz: float,
              scale: float, offset: int, noise: np.ndarray) -> float:
     """Brightness factor of a procedural texture at a local surface point."""
@@ -103,7 +103,7 @@ def _pattern(tex: int, kind: int, px: float, py: float, pz: float, nx: float, ny
     return 0.6 + 0.7 * _noise(noise, u * 8.0 / scale, v * 0.7 / scale, offset)  # bark
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel(nogil=True)
 def shade(D: np.ndarray, depth: np.ndarray, index: np.ndarray, o: np.ndarray,
           kind: np.ndarray, R: np.ndarray, T: np.ndarray, size: np.ndarray, mat: np.ndarray,
           noise: np.ndarray, atlas: np.ndarray, atlas_sizes: np.ndarray, atlas_offsets: np.ndarray,
