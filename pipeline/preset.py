@@ -22,6 +22,10 @@ if TYPE_CHECKING:
 
 #: Where the demo presets ship (configs/demo).
 KIND = "demo"
+#: Recording seeds of one demo seed span less than this (``fusion_pipeline.plan``); demo seeds stay below
+#: the synthesiser's 2**32 limit with it.
+SEED_STRIDE = 10_000
+MAX_SEED = 2**32 // SEED_STRIDE - 1
 
 
 class DemoPreset(StrictModel):
@@ -42,9 +46,11 @@ class DemoPreset(StrictModel):
     val_every: int = Field(ge=1, description="Validate every this many epochs (and after the last).")
     method: Literal["original", "reordered", "discretized"] = "discretized"
     gamma: float = Field(0.1, gt=0)
-    augment: dict[str, float] = Field(default_factory=dict, description="Augmentations that differ from the "
+    augment: dict[str, float | str] = Field(default_factory=dict, description="Augmentations that differ from the "
                                       "training config's defaults.")
     layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
+    seed: int = Field(0, ge=0, le=MAX_SEED, description="Draws the world (every recording's seed) and the "
+                      "training seed; 0 is the run the README shows.")
 
     @field_validator("seconds")
     @classmethod
@@ -59,7 +65,7 @@ class DemoPreset(StrictModel):
 
     @field_validator("augment")
     @classmethod
-    def _known_augmentations(cls, v: dict[str, float]) -> dict[str, float]:
+    def _known_augmentations(cls, v: dict[str, float | str]) -> dict[str, float | str]:
         from fusion_train.config import AugmentConfig
 
         try:
@@ -104,5 +110,5 @@ def train_settings(preset: DemoPreset) -> tuple[ModelConfig, TrainConfig]:
     model_cfg = load_model(ModelConfig, resolve_preset("model", preset.model))
     cfg = TrainConfig(epochs=preset.epochs, batch=preset.batch, imgsz=preset.imgsz, optimizer=preset.optimizer,
                       lr=preset.lr, burn_in=1000 if sgd else 50, schedule="step" if sgd else "cosine",
-                      val_every=preset.val_every, augment=AugmentConfig(**preset.augment))
+                      val_every=preset.val_every, augment=AugmentConfig(**preset.augment), seed=preset.seed)
     return model_cfg, cfg

@@ -28,7 +28,7 @@ from fusion_train.data import (
     read_split,
 )
 
-from fusion_data.dataset.format import SAMPLE_COLUMNS
+from fusion_data.dataset.format import SAMPLE_COLUMNS, decode_xyz, encode_xyz
 from fusion_data.dataset.reader import Dataset
 from fusion_data.errors import InputError
 
@@ -529,3 +529,43 @@ def test_hflip_on_the_uint16_encoding_equals_the_flip_in_metres():
     np.testing.assert_array_equal(decoded, flipped_metres)
     np.testing.assert_array_equal(b1, b2)
     assert (flipped_png[~ok_flipped] == 0).all()
+
+
+def _render_square(range_m: float, side_m: float, f: float, wh: tuple[int, int]) -> np.ndarray:
+    """XYZ image (X forward, Y left, Z up) of a fronto-parallel square at ``range_m`` seen by a centred pinhole."""
+    w, h = wh
+    u, v = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
+    y, z = -u * range_m / f, -v * range_m / f  # the ray of each pixel centre at the square's range
+    inside = (np.abs(y) <= side_m / 2) & (np.abs(z) <= side_m / 2)
+    xyz = np.zeros((h, w, 3), np.float32)
+    xyz[inside] = np.stack([np.full(inside.sum(), range_m), y[inside], z[inside]], 1)
+    return xyz
+
+
+@pytest.mark.parametrize("zoom", [0.8, 1.25])
+def test_range_zoom_shows_the_scene_at_a_new_range(zoom):
+    """Zoom + range_zoom of a square at 20 m is the square rendered at 20 / zoom m (pixel for pixel)."""
+    wh, f = (160, 96), 120.0
+    near = _render_square(20.0 / zoom, 1.6, f, wh)
+    far = _render_square(20.0, 1.6, f, wh)
+    centre = (wh[0] / 2 * (1 - zoom), wh[1] / 2 * (1 - zoom))  # a zoom about the image centre
+    bgr = np.zeros((wh[1], wh[0], 3), np.uint8)
+    _, warped, _ = augment.affine(bgr, far, np.zeros((0, 5)), zoom, centre, wh)
+    got = augment.range_zoom(warped, zoom)
+    both = (got[..., 0] > 0) & (near[..., 0] > 0)
+    assert both.sum() >= 0.95 * min((got[..., 0] > 0).sum(), (near[..., 0] > 0).sum())  # same pixels hold it
+    np.testing.assert_allclose(got[both, 0], near[both, 0], rtol=1e-6)  # its range
+    np.testing.assert_allclose(got[both, 1:], near[both, 1:], atol=1.6 / (2 * f / (20 / zoom)) * 2 + 1e-6)
+    _, kept, _ = augment.affine(bgr, far, np.zeros((0, 5)), zoom, centre, wh)
+    assert np.allclose(kept[both, 0], 20.0)  # without range_zoom a zoom keeps the range: a bigger square at 20 m
+
+
+def test_range_zoom_on_the_encoding_matches_metres():
+    rng = np.random.default_rng(3)
+    xyz = np.zeros((6, 7, 3), np.float32)
+    xyz[1:5, 2:6] = rng.uniform([5, -3, -2], [40, 3, 2], (4, 4, 3))
+    png = encode_xyz(xyz, xyz[..., 0] > 0)
+    got, valid = decode_xyz(augment.range_zoom(png, 1.3))
+    np.testing.assert_array_equal(valid, xyz[..., 0] > 0)  # no data stays no data
+    np.testing.assert_allclose(got, augment.range_zoom(decode_xyz(png)[0], 1.3), atol=0.0051)
+    assert augment.range_zoom(png, 1.0) is png

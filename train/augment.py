@@ -20,6 +20,13 @@ full-size image.
   because interpolating between a near and a far surface, or between data
   and no data, would invent points that no surface holds. Coordinates keep
   their values: zooming stands for a change of image scale, not of range.
+- ``range_zoom``: what a zoom by z means physically for XYZ. A target that
+  looks z times larger is at 1/z its range: every pixel's ray direction
+  (offset from the image centre) grows by z and its range shrinks by z, so
+  the forward coordinate X is divided by z while Y = X tan(azimuth) and
+  Z = X tan(elevation) keep their values (exact for a zoom about the
+  principal point and a LiDAR x axis along the optical axis; the default
+  rig's principal point is 8 px off centre, its axes 0.6 degrees apart).
 - ``hsv``: hue, saturation and exposure jitter of the RGB image only
   (darknet's defaults 0.1, 1.5, 1.5); XYZ is a measurement, not a colour.
 - ``mosaic``: four samples in the quadrants of one, each already letterboxed
@@ -30,6 +37,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from fusion_data.dataset.format import XYZ_OFFSET
 
 #: RGB value of the letterbox padding (darknet pads with 0.5 grey); XYZ padding is 0, no data.
 PAD_BGR = (127, 127, 127)
@@ -50,6 +59,24 @@ def hflip(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarr
     boxes = boxes.copy()
     boxes[:, [1, 3]] = width - boxes[:, [3, 1]]
     return bgr[:, ::-1].copy(), xyz, boxes
+
+
+def range_zoom(xyz: np.ndarray, zoom: float) -> np.ndarray:
+    """The XYZ image of the scene at ``1 / zoom`` its range: X divided by ``zoom``, Y and Z kept.
+
+    ``xyz`` is float32 metres (X, Y, Z) or the dataset's uint16 encoding (OpenCV's Z, Y, X order); pixels
+    without data stay without data.
+    """
+    if zoom == 1.0:
+        return xyz
+    out = xyz.copy()
+    if xyz.dtype != np.uint16:
+        out[..., 0] /= np.float32(zoom)
+        return out
+    valid = (xyz != 0).any(axis=2)
+    code = np.rint((xyz[..., 2].astype(np.float64) - XYZ_OFFSET) / zoom) + XYZ_OFFSET
+    out[..., 2] = np.where(valid, np.clip(code, 1, 65535), 0).astype(np.uint16)
+    return out
 
 
 def hsv(bgr: np.ndarray, rng: np.random.Generator, hue: float, saturation: float, exposure: float) -> np.ndarray:
@@ -126,8 +153,12 @@ def random_affine(src_wh: tuple[int, int], out_wh: tuple[int, int], rng: np.rand
 
 
 def mosaic(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], out_wh: tuple[int, int],
-           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Four (bgr, xyz, boxes) samples letterboxed into the quadrants around a random centre."""
+           rng: np.random.Generator, range_zoom_xyz: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Four (bgr, xyz, boxes) samples letterboxed into the quadrants around a random centre.
+
+    With ``range_zoom_xyz`` each quadrant's XYZ is :func:`range_zoom` ed by its scale against the whole
+    canvas's letterbox (a quadrant shows its scene smaller: farther away).
+    """
     w, h = out_wh
     cx = int(rng.uniform(0.25, 0.75) * w)
     cy = int(rng.uniform(0.25, 0.75) * h)
@@ -141,6 +172,8 @@ def mosaic(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]], out_wh: tup
             continue
         s, (dx, dy) = letterbox_params((sb.shape[1], sb.shape[0]), (cw, ch))
         qb, qx, qboxes = affine(sb, sx, boxes, s, (dx, dy), (cw, ch))
+        if range_zoom_xyz:
+            qx = range_zoom(qx, s / letterbox_params((sb.shape[1], sb.shape[0]), out_wh)[0])
         bgr[y0:y1, x0:x1] = qb
         xyz[y0:y1, x0:x1] = qx
         qboxes = qboxes.copy()

@@ -197,12 +197,14 @@ class DetectionDataset(torch.utils.data.Dataset):
             if cfg.mosaic and rng.random() < cfg.mosaic:
                 others = rng.integers(0, len(self.rows), 3)
                 parts = [self._flipped_raw(int(i), rng, cfg) for i in (index, *others)]
-                bgr, png, boxes = augment.mosaic(parts, self.imgsz, rng)
+                bgr, png, boxes = augment.mosaic(parts, self.imgsz, rng, cfg.xyz_zoom == "range")
             else:
                 bgr, png, boxes = self._flipped_raw(index, rng, cfg)
                 scale, shift = augment.random_affine((bgr.shape[1], bgr.shape[0]), self.imgsz, rng, cfg.scale,
                                                      cfg.translate)
                 bgr, png, boxes = augment.affine(bgr, png, boxes, scale, shift, self.imgsz)
+                if cfg.xyz_zoom == "range" and self.modality != "rgb":
+                    png = augment.range_zoom(png, scale / self.letterbox(index).scale)
             if self.modality != "xyz":  # after the warp: the jitter costs the input's size, not the image's
                 bgr = augment.hsv(bgr, rng, cfg.hue, cfg.saturation, cfg.exposure)
         xyz, _ = decode_xyz(png)

@@ -1,0 +1,164 @@
+"""The training-recipe study: which settings make the demo's models generalise, measured over seeds.
+
+Every variant trains on the default demo's recordings (the same world, seeds
+and test split as ``fusion demo``) at the demo's budget (nano model,
+320x192, 16 epochs, Adam) and changes one thing: the accumulation k, the
+augmentations, or what a zoom does to XYZ. Each (variant, seed) trains the
+chosen modalities side by side and scores them on the test split; one row per
+model goes to OUT/study.csv (appended as runs finish) and the whole table to
+OUT/study.md.
+
+    python experiments/recipe_study.py --out runs/study --variants k40-flip,k40-flip-zoom --seeds 0,1 \\
+        [--modalities xyz,fused] [--recordings runs/demo/recordings] [--device auto]
+
+The recordings are synthesised into OUT/recordings unless ``--recordings``
+names a demo run's folder that holds them. Datasets (one per k) and runs
+that finished are not redone: rerun the same command after a stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import sys
+from pathlib import Path
+from typing import Any
+
+from fusion_eval.rows import ROWS
+from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
+from fusion_pipeline.stages import build, evaluate, synthesise
+from fusion_train.config import Modality
+from fusion_train.pool import TrainJob, sigterm_raises, train_jobs
+from fusion_train.trainer import resolve_device
+
+from fusion_data.errors import FusionError, Interrupted
+
+#: The demo's augmentation settings (everything off); a variant lays its own over them.
+_OFF = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
+_FLIP = {"hflip": 0.5}
+_ZOOM = {"scale": 0.25, "translate": 0.1}
+#: name -> (k, augmentation over the demo's, what it tests)
+VARIANTS: dict[str, tuple[int, dict[str, Any], str]] = {
+    "k20-none": (20, {}, "the demo's recipe"),
+    "k40-none": (40, {}, "the paper's accumulation (400 ms)"),
+    "k20-flip": (20, _FLIP, "horizontal flips at the demo's k"),
+    "k40-flip": (40, _FLIP, "horizontal flips"),
+    "k40-flip-zoom": (40, {**_FLIP, **_ZOOM}, "flips, zoom and shift; XYZ keeps its values"),
+    "k40-flip-zoom-range": (40, {**_FLIP, **_ZOOM, "xyz_zoom": "range"},
+                            "flips, zoom and shift; a zoom moves the scene in range"),
+    "k40-flip-scale-range": (40, {**_FLIP, "scale": 0.25, "xyz_zoom": "range"},
+                             "flips and zoom without shift; a zoom moves the scene in range"),
+    "k40-flip-hsv": (40, {**_FLIP, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
+                     "flips and colour jitter (RGB only)"),
+}
+COLUMNS = ["variant", "k", "seed", "modality", "best_val", *ROWS, "epochs", "seconds"]
+
+say = functools.partial(print, flush=True)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs/study"))
+    parser.add_argument("--variants", default="k40-flip")
+    parser.add_argument("--seeds", default="0")
+    parser.add_argument("--modalities", default="xyz,fused")
+    parser.add_argument("--recordings", type=Path, default=None)
+    parser.add_argument("--device", default="auto")
+    args = parser.parse_args()
+    variants = args.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise FusionError(f"variants {','.join(unknown)}: choose from {', '.join(VARIANTS)}")
+    modalities: list[Modality] = [m for m in ("rgb", "xyz", "fused") if m in args.modalities.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    device = resolve_device(args.device)
+    try:
+        with sigterm_raises():
+            for variant in variants:
+                for seed in seeds:
+                    run_variant(args.out, args.recordings or args.out / "recordings", variant, seed, modalities,
+                                device)
+    except (KeyboardInterrupt, Interrupted) as err:
+        raise Interrupted(f"stopped: finished runs and each model's last epoch are kept in {args.out}; "
+                          "run the same command again to continue") from err
+    (args.out / "study.md").write_text(study_markdown(args.out / "study.csv"), encoding="utf-8")
+    print(study_markdown(args.out / "study.csv"))
+    return 0
+
+
+def variant_preset(variant: str, seed: int) -> tuple[DemoPreset, int]:
+    """The default demo's preset with the variant's k and augmentation, and the training seed."""
+    k, augment, _ = VARIANTS[variant]
+    base = load_preset("default")
+    return base.replace(k=k, augment={**_OFF, **augment}), seed
+
+
+def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities: list[Modality],
+                device: str) -> None:
+    """Train and score one variant at one seed (unless its rows are in study.csv already)."""
+    done = {(r["variant"], r["seed"], r["modality"]) for r in _rows(out / "study.csv")}
+    todo = [m for m in modalities if (variant, str(seed), m) not in done]
+    if not todo:
+        return
+    preset, seed = variant_preset(variant, seed)
+    synthesised = synthesise(recordings, load_preset("default"))
+    dataset = build(out / "datasets" / f"k{preset.k}", preset, synthesised.recordings).path
+    folder = out / "runs" / variant / f"seed{seed}"
+    jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m) for m in todo]
+    model_cfg, cfg = train_settings(preset)
+    results = train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed}), device, False, say)
+    scored = evaluate(out / "eval" / variant / f"seed{seed}", dataset, {j.modality: j.run for j in jobs},
+                      device).results
+    for job in (r.job for r in results):
+        rows = scored[job.modality].rows
+        log = _rows(job.run / "log.csv")
+        vals = [float(r["val_map50"]) for r in log if r["val_map50"]]
+        _append(out / "study.csv", {
+            "variant": variant, "k": preset.k, "seed": seed, "modality": job.modality,
+            "best_val": _pct(max(vals) if vals else None),
+            **{name: _pct(rows[name].map_darknet if name in rows else None) for name in ROWS},
+            "epochs": len(log), "seconds": f"{sum(float(r['seconds']) for r in log):.0f}"})
+
+
+def _pct(value: float | None) -> str:
+    return "" if value is None else f"{100 * value:.2f}"
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with path.open(newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+def _append(path: Path, row: dict[str, Any]) -> None:
+    new = not path.is_file()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, COLUMNS)
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def study_markdown(path: Path) -> str:
+    """study.csv as a Markdown table, one row per model, with what each variant tests."""
+    rows = _rows(path)
+    lines = ["| variant | what it tests | k | seed | model | best val | " + " | ".join(ROWS) + " |",
+             "|---|---|---|---|---|---|" + "---|" * len(ROWS)]
+    for r in rows:
+        lines.append(f"| {r['variant']} | {VARIANTS[r['variant']][2]} | {r['k']} | {r['seed']} | {r['modality']} "
+                     f"| {r['best_val']} | " + " | ".join(r[name] or "-" for name in ROWS) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # the training processes are spawned: they import this file
+    try:
+        sys.exit(main())
+    except Interrupted as e:
+        print(f"recipe_study: {e}", file=sys.stderr)
+        sys.exit(130)
+    except FusionError as e:
+        print(f"recipe_study: error: {e}", file=sys.stderr)
+        sys.exit(2)
