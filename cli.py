@@ -330,16 +330,20 @@ def eval_(
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto (checkpoints, TorchScript)."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Output folder.",
                                     show_default="runs/eval/<dataset>"),
+    bootstrap: int = typer.Option(1000, "--bootstrap", min=0, help="Bootstrap replicates of the 95 % interval of "
+                                  "each darknet AP (test images resampled within each subset); 0: none."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap: the same seed resamples the same images "
+                             "for every model, so their intervals are paired."),
 ) -> None:
-    """AP per row of the paper's Table III (GL, LL, CD, SUM, GL-D+SUM) for each model; with several models,
-    Table III itself."""
+    """AP per row of the paper's Table III (GL, LL, CD, SUM, GL-D+SUM) for each model, the darknet AP with its
+    95 % bootstrap interval; with several models, Table III itself."""
     from fusion_eval.compare import compare_models
     from fusion_eval.evaluate import EvalSettings
     from fusion_eval.table import to_markdown
     from fusion_train.trainer import resolve_device
 
     settings = EvalSettings(split=split, subsets=_subsets(subsets), iou=iou, conf=conf, nms=nms, batch=batch,
-                            examples=examples)
+                            examples=examples, bootstrap=bootstrap, seed=seed)
     result = compare_models(models, data, settings, out if out is not None else Path("runs") / "eval" / data.name,
                             device=resolve_device(device), progress=_settings.progress, say=_say)
     if result.table is not None:
@@ -354,7 +358,8 @@ def table_(
     metric: Literal["map_darknet", "map_coco", "map_voc11", "map_coco_50_95"] = typer.Option(
         "map_darknet", "--metric", help="Cell values (darknet all-point AP is the paper's)."),
 ) -> None:
-    """The paper's Table III from the results of several fusion eval runs (Markdown; CSV and LaTeX with --out)."""
+    """The paper's Table III from the results of several fusion eval runs (Markdown; CSV and LaTeX with --out);
+    darknet AP cells carry their bootstrap interval in brackets where the evaluation drew one."""
     from fusion_eval.table import tables_from_results, to_markdown
 
     parts, written = tables_from_results(results, metric, out)

@@ -5,14 +5,16 @@ inference in batches with the model's own modality, normalisation and input
 size (letterboxed as in training), the detections above ``conf`` kept with
 their sigmas after NMS (at most :data:`MAX_DET` per image); then per row of Table III (GL, LL, CD, SUM,
 GL-D+SUM; see :mod:`fusion_eval.rows`) and per class: darknet's AP
-(all-point, the headline), VOC 11-point AP, and COCO's AP50, AP75 and
-AP50:95 (101 points), with the counts.
+(all-point, the headline) with its bootstrap confidence interval over the
+test images (:mod:`fusion_eval.bootstrap`), VOC 11-point AP, and COCO's
+AP50, AP75 and AP50:95 (101 points), with the counts.
 
 Written to the output folder, whole or not at all (staged beside it, then
 moved over an earlier evaluation's files):
 
-- ``results.json``: every number, thresholds, counts, the model's and the
-  dataset's identity (format ``fusion-eval-results``, version 1);
+- ``results.json``: every number, thresholds, the bootstrap's settings,
+  counts, the model's and the dataset's identity (format
+  ``fusion-eval-results``, version 2);
 - ``detections.coco.json`` (COCO results, with each detection's sigmas) and
   ``ground_truth.coco.json`` (COCO annotations of the same images), for
   other tools; boxes in COCO's pixel convention (left edge x = 0);
@@ -30,10 +32,20 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from fusion_eval.bootstrap import LEVEL, REPLICATES, SEED, row_intervals
 from fusion_eval.plots import annotate, pr_curve_png
-from fusion_eval.results import DatasetIdentity, EvalResults, ModelIdentity, RowResult, Thresholds, write_results
+from fusion_eval.results import (
+    BootstrapRecord,
+    DatasetIdentity,
+    EvalResults,
+    ModelIdentity,
+    RowResult,
+    Thresholds,
+    write_results,
+)
 from fusion_eval.rows import rows_for
 from fusion_eval.runner import Runner, load_runner
+from fusion_eval.table import percent_cell
 from fusion_train.data import DetectionDataset, load_raw
 from fusion_train.metrics import all_point_ap, match, summary
 from fusion_train.predict import predict
@@ -55,10 +67,10 @@ COCO_MAX_DETS = 100
 
 @dataclass
 class EvalSettings:
-    """Thresholds and selection of one evaluation.
+    """Thresholds, selection and bootstrap (``bootstrap`` replicates, 0 for none; ``seed``) of one evaluation.
 
     Raises:
-        ConfigError: a subset that is not one of the paper's, or no subset.
+        ConfigError: a subset that is not one of the paper's, no subset, or a negative number of replicates.
     """
 
     split: str = "test"
@@ -68,11 +80,22 @@ class EvalSettings:
     nms: float = 0.45
     batch: int = 8
     examples: int = 2
+    bootstrap: int = REPLICATES
+    seed: int = SEED
 
     def __post_init__(self) -> None:
         unknown = [s for s in self.subsets if s not in SUBSETS]
         if unknown or not self.subsets:
             raise ConfigError(f"subsets {','.join(self.subsets) or '(none)'}: choose from {', '.join(SUBSETS)}")
+        if self.bootstrap < 0:
+            raise ConfigError(f"bootstrap {self.bootstrap}: the number of replicates is 0 (none) or more")
+
+    def bootstrap_record(self) -> BootstrapRecord | None:
+        """The bootstrap these settings ask for (stratified by subset, at :data:`~fusion_eval.bootstrap.LEVEL`),
+        or None for none."""
+        if not self.bootstrap:
+            return None
+        return BootstrapRecord(replicates=self.bootstrap, level=LEVEL, seed=self.seed, strata="subset")
 
 
 def check_compatible(runner: Runner, ds: Dataset) -> None:
@@ -129,12 +152,13 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
                                       max_det=MAX_DET, progress=f"eval {runner.path.name}" if progress else None)]
     truths = [read_truths(data, i) for i in range(len(rows))]
     subset_of = np.array([r.subset for r in rows])
+    bootstrap = settings.bootstrap_record()
     results = EvalResults(
         model=ModelIdentity.model_validate(runner.identity()), dataset=dataset_identity(ds, settings.split),
         thresholds=Thresholds(iou=settings.iou, conf=settings.conf, nms=settings.nms, max_det=MAX_DET,
                               coco_max_dets=COCO_MAX_DETS),
-        counts={s: int((subset_of == s).sum()) for s in sorted(set(subset_of.tolist()))},
-        rows=row_summaries(dets, truths, subset_of, len(ds.classes), settings.iou),
+        bootstrap=bootstrap, counts={s: int((subset_of == s).sum()) for s in sorted(set(subset_of.tolist()))},
+        rows=row_summaries(dets, truths, subset_of, len(ds.classes), settings.iou, bootstrap),
         seconds=time.perf_counter() - t0, created=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
     try:
         with staged_folder(out, last="results.json") as stage:
@@ -150,24 +174,29 @@ def evaluate(model: str | Path, dataset: str | Path, settings: EvalSettings, out
 
 
 def row_summaries(dets: list[np.ndarray], truths: list[np.ndarray], subset_of: np.ndarray, n_classes: int,
-                  iou: float = 0.5) -> dict[str, RowResult]:
-    """Every Table III row computable from the subsets present: the metrics summary of its pooled images.
+                  iou: float = 0.5, bootstrap: BootstrapRecord | None = None) -> dict[str, RowResult]:
+    """Every Table III row computable from the subsets present: the metrics summary of its pooled images, and
+    with ``bootstrap`` the interval of its darknet mAP (one draw of images shared by all rows).
 
     Args:
         dets: per image, (N, >= 6) detections ``x0, y0, x1, y1, score, class, ...``.
         truths: per image, (M, 5) ground truth.
         subset_of: per image, its subset (GL, LL, CD or GL-D).
     """
+    rows = rows_for(set(np.asarray(subset_of).tolist()))
+    intervals = (row_intervals(dets, truths, subset_of, rows, n_classes, iou, bootstrap.replicates, bootstrap.seed,
+                               bootstrap.level) if bootstrap is not None else {})
     out = {}
-    for name, subsets in rows_for(set(np.asarray(subset_of).tolist())).items():
+    for name, subsets in rows.items():
         idx = np.nonzero(np.isin(subset_of, subsets))[0]
         s = summary([dets[i][:, :6] for i in idx], [truths[i] for i in idx], n_classes, iou)
-        out[name] = RowResult.model_validate({**s, "subsets": list(subsets)})
+        out[name] = RowResult.model_validate({**s, "ci_darknet": intervals.get(name), "subsets": list(subsets)})
     return out
 
 
 def format_rows(results: EvalResults) -> str:
-    """The rows of one evaluation as a small Markdown table (AP in percent)."""
+    """The rows of one evaluation as a small Markdown table (AP in percent; the darknet AP's interval in
+    brackets, said under the table, when drawn)."""
     iou = results.thresholds.iou
     title = (f"{results.model.name} ({results.model.modality}) on {results.dataset.name} "
              f"{results.dataset.split}, IoU {iou:g}")
@@ -175,13 +204,12 @@ def format_rows(results: EvalResults) -> str:
               "AP50:95 COCO |")
     lines = [title, header, "|---|---|---|---|---|---|---|"]
     for name, r in results.rows.items():
-        lines.append(f"| {name} | {r.images} | {r.ground_truth} | {r.detections} | {_pct(r.map_darknet)} "
-                     f"| {_pct(r.map_coco)} | {_pct(r.map_coco_50_95)} |")
+        lines.append(f"| {name} | {r.images} | {r.ground_truth} | {r.detections} "
+                     f"| {percent_cell(r.map_darknet, r.ci_darknet)} | {percent_cell(r.map_coco)} "
+                     f"| {percent_cell(r.map_coco_50_95)} |")
+    if results.bootstrap is not None:
+        lines += ["", f"AP{100 * iou:g} darknet [low, high]: {results.bootstrap.describe()}."]
     return "\n".join(lines)
-
-
-def _pct(v: float | None) -> str:
-    return "-" if v is None else f"{100 * v:.2f}"
 
 
 def _write_pr_curves(folder: Path, runner: Runner, ds: Dataset, dets: list[np.ndarray], truths: list[np.ndarray],

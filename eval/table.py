@@ -6,13 +6,19 @@ Columns are labelled from the model's modality and its dataset's build:
 method (``reordered`` is the paper's "smooth"; ``discretized`` is labelled by
 its gamma; ``original`` by its name). Columns are ordered as in the paper:
 vision-only, LiDAR-only, then the fused columns. Cells are mAP-50 in percent
-(darknet's all-point AP, the paper's metric).
+(darknet's all-point AP, the paper's metric). Evaluations that drew a
+bootstrap (:mod:`fusion_eval.bootstrap`) give each cell its interval,
+``60.94 [55.12, 66.30]`` in Markdown and LaTeX, under a line that says what
+the brackets are, and ``ci_low`` / ``ci_high`` columns in CSV; without
+intervals the table is as before.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 from fusion_eval.results import EvalResults, Metric, read_results
 from fusion_eval.rows import ROWS
@@ -22,8 +28,25 @@ from fusion_data.files import atomic_write, check_out_dir, os_error_cause
 
 _ORDER = {"rgb": 0, "xyz": 1, "fused": 2}
 
-#: (column labels, row names, cells): Table III, ready for each format.
-Table = tuple[list[str], list[str], list[list[str]]]
+
+
+@dataclass(frozen=True)
+class Intervals:
+    """The intervals of a table's cells: per row and column ``(low, high)`` in percent (None where a cell has
+    none), and the line that says what they are."""
+
+    cells: list[list[tuple[str, str] | None]]
+    note: str
+
+
+class Table(NamedTuple):
+    """Table III, ready for each format (``to_markdown(*table)``): column labels, row names, cells in percent
+    ("-" where absent) and their intervals (None when no cell has one)."""
+
+    labels: list[str]
+    names: list[str]
+    cells: list[list[str]]
+    intervals: Intervals | None = None
 
 
 def column_label(results: EvalResults) -> str:
@@ -50,7 +73,8 @@ def _column_key(results: EvalResults) -> tuple[int, int, float, str]:
 
 
 def table(results: Sequence[EvalResults], metric: Metric = "map_darknet") -> Table:
-    """(column labels, row names, cells) with the paper's column order; a label seen twice gets the model name."""
+    """Table III with the paper's column order (a label seen twice gets the model name); the intervals of the
+    darknet mAP when ``metric`` is it and some evaluation drew them."""
     ordered = sorted(results, key=_column_key)
     labels = [column_label(r) for r in ordered]
     labels = [f"{lab} [{r.model.name}]" if labels.count(lab) > 1 else lab
@@ -61,14 +85,43 @@ def table(results: Sequence[EvalResults], metric: Metric = "map_darknet") -> Tab
         if labels.count(lab) > 1:
             labels[i] = f"{lab} #{seen[lab]}"
     names = [n for n in ROWS if any(n in r.rows for r in ordered)]
-    cells = []
-    for n in names:
-        row = []
-        for r in ordered:
-            v = r.rows[n].metric(metric) if n in r.rows else None
-            row.append("-" if v is None else f"{100 * v:.2f}")
-        cells.append(row)
-    return labels, names, cells
+    cells = [[_percent(r.rows[n].metric(metric) if n in r.rows else None) for r in ordered] for n in names]
+    bounds = [[_bounds(r.rows[n].ci_darknet) if n in r.rows and metric == "map_darknet" else None for r in ordered]
+              for n in names]
+    drawn = any(b is not None for row in bounds for b in row)
+    return Table(labels, names, cells, Intervals(bounds, _note(ordered, labels)) if drawn else None)
+
+
+def _note(ordered: Sequence[EvalResults], labels: Sequence[str]) -> str:
+    """The line under the table that says what the brackets are (per column where the columns drew differently)."""
+    records = {r.bootstrap for r in ordered if r.bootstrap is not None}
+    if len(records) == 1:
+        text = f"[low, high]: {records.pop().describe()}"
+    else:
+        text = "[low, high]: " + "; ".join(f"{lab}: {r.bootstrap.describe()}"
+                                           for lab, r in zip(labels, ordered, strict=True) if r.bootstrap is not None)
+    missing = [lab for lab, r in zip(labels, ordered, strict=True) if r.bootstrap is None]
+    return text + (f"; none drawn for {', '.join(missing)}." if missing else ".")
+
+
+def _percent(value: float | None) -> str:
+    """A fraction as a Table III cell: percent with two decimals, "-" where absent."""
+    return "-" if value is None else f"{100 * value:.2f}"
+
+
+def _bounds(interval: tuple[float, float] | None) -> tuple[str, str] | None:
+    """An interval's bounds as cells."""
+    return None if interval is None else (_percent(interval[0]), _percent(interval[1]))
+
+
+def _bracketed(cell: str, bounds: tuple[str, str] | None) -> str:
+    """``60.94 [55.12, 66.30]``: the cell and its interval; the cell alone without one."""
+    return cell if bounds is None else f"{cell} [{bounds[0]}, {bounds[1]}]"
+
+
+def percent_cell(value: float | None, interval: tuple[float, float] | None = None) -> str:
+    """A fraction as a cell in percent, with its interval in brackets when given (``format_rows``' cells)."""
+    return _bracketed(_percent(value), _bounds(interval))
 
 
 def write_tables(folder: str | Path, parts: Table) -> Path:
@@ -106,36 +159,54 @@ def tables_from_results(paths: Sequence[str | Path], metric: Metric = "map_darkn
     return parts, write_tables(out, parts) if out is not None else None
 
 
-def to_markdown(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
-    """Markdown table."""
+def to_markdown(labels: list[str], names: list[str], cells: list[list[str]],
+                intervals: Intervals | None = None) -> str:
+    """Markdown table; with intervals, each in brackets after its cell and the line that says what they are."""
     lines = ["| test subset | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    lines += [f"| {n} | " + " | ".join(c) + " |" for n, c in zip(names, cells, strict=True)]
+    for n, row, bounds in zip(names, cells, _cell_bounds(cells, intervals), strict=True):
+        lines.append(f"| {n} | " + " | ".join(_bracketed(c, b) for c, b in zip(row, bounds, strict=True)) + " |")
+    if intervals is not None:
+        lines += ["", intervals.note]
     return "\n".join(lines)
 
 
-def to_csv(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
-    """CSV with a header row."""
+def _cell_bounds(cells: list[list[str]], intervals: Intervals | None) -> list[list[tuple[str, str] | None]]:
+    """Each cell's interval bounds; None for every cell of a table without intervals."""
+    return intervals.cells if intervals is not None else [[None] * len(row) for row in cells]
+
+
+def to_csv(labels: list[str], names: list[str], cells: list[list[str]], intervals: Intervals | None = None) -> str:
+    """CSV with a header row; with intervals, ``<label> ci_low`` and ``<label> ci_high`` columns after each
+    label's (empty where a cell has none), so every field stays one number."""
     import csv
     import io
 
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["test subset", *labels])
-    w.writerows([n, *c] for n, c in zip(names, cells, strict=True))
+    if intervals is None:
+        w.writerow(["test subset", *labels])
+        w.writerows([n, *c] for n, c in zip(names, cells, strict=True))
+        return buf.getvalue()
+    w.writerow(["test subset", *(f"{lab}{suffix}" for lab in labels for suffix in ("", " ci_low", " ci_high"))])
+    for n, row, bounds in zip(names, cells, intervals.cells, strict=True):
+        w.writerow([n, *(v for c, b in zip(row, bounds, strict=True) for v in (c, *(b or ("", ""))))])
     return buf.getvalue()
 
 
-def to_latex(labels: list[str], names: list[str], cells: list[list[str]]) -> str:
-    """A LaTeX tabular (booktabs), the best value of each row in bold."""
+def to_latex(labels: list[str], names: list[str], cells: list[list[str]], intervals: Intervals | None = None) -> str:
+    """A LaTeX tabular (booktabs), the best value of each row in bold; intervals in brackets after the values,
+    said in a comment line above."""
     def esc(s: str) -> str:
         return s.replace("_", r"\_").replace("%", r"\%").replace("gamma=", r"$\gamma$=")
 
-    lines = [r"\begin{tabular}{l" + "c" * len(labels) + "}", r"\toprule",
-             "Test subset & " + " & ".join(esc(lab) for lab in labels) + r" \\", r"\midrule"]
-    for n, row in zip(names, cells, strict=True):
+    lines = [f"% {intervals.note}"] if intervals is not None else []
+    lines += [r"\begin{tabular}{l" + "c" * len(labels) + "}", r"\toprule",
+              "Test subset & " + " & ".join(esc(lab) for lab in labels) + r" \\", r"\midrule"]
+    for n, row, bounds in zip(names, cells, _cell_bounds(cells, intervals), strict=True):
         values = [float(v) for v in row if v != "-"]
         best = max(values) if values else None
-        out = [rf"\textbf{{{v}}}" if v != "-" and float(v) == best else v for v in row]
+        out = [_bracketed(rf"\textbf{{{v}}}" if v != "-" and float(v) == best else v, b)
+               for v, b in zip(row, bounds, strict=True)]
         lines.append(f"{esc(n)} & " + " & ".join(out) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines)

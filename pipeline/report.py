@@ -2,6 +2,8 @@
 
 The README links the dataset's preview mosaic, each model's precision-recall
 curves and, per subset, one of its best and one of its worst test images.
+Each cell of our table carries its bootstrap interval over the test images
+where the evaluation drew one (``fusion eval --bootstrap``).
 """
 
 from __future__ import annotations
@@ -64,8 +66,7 @@ def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[
     _write(out / "table.csv", to_csv(*parts) + "\n")
     _write(out / "table.tex", to_latex(*parts) + "\n")
     preview(ds, out / "preview.png")
-    lines = [f"# fusion demo ({preset.name})", "",
-             "Table III on the synthetic world: mAP-50 (%, darknet's all-point AP) per test subset.", "", md, "",
+    lines = [f"# fusion demo ({preset.name})", "", _table_caption(parts.intervals is not None), "", md, "",
              "The paper's Table III:", "", paper_table_markdown(), "",
              "## Settings", "", *_settings(preset, counts), "", "## Time per stage", ""]
     lines += [f"- {name}: {sec:.0f} s" for name, sec in stage_seconds.items()]
@@ -74,6 +75,16 @@ def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[
         lines += _figures(out, modality)
     _write(out / "README.md", "\n".join(lines))
     return Report(out / "README.md", md)
+
+
+def _table_caption(intervals: bool) -> str:
+    """The README's sentence above our table, which says what the brackets are when the table has them."""
+    caption = "Table III on the synthetic world: mAP-50 (%, darknet's all-point AP) per test subset"
+    if not intervals:
+        return caption + "."
+    return (caption + ", in brackets its bootstrap confidence interval over the test images (the line under the table "
+            "says how it was drawn). The same images are resampled for every model, so the intervals are paired; "
+            "overlapping intervals alone do not show that two models are equal.")
 
 
 def _settings(preset: DemoPreset, counts: dict[Subset, dict[str, int]]) -> list[str]:

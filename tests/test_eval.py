@@ -126,10 +126,13 @@ def test_eval_files_and_coco_json_agree_with_pycocotools(exported: dict[str, Pat
     assert results.model.modality == "fused" and results.dataset.method == "discretized"
     assert results.counts == {"GL": 8}
     doc = json.loads((tmp_path / "results.json").read_text())
-    assert list(doc) == ["format", "format_version", "model", "dataset", "thresholds", "counts", "rows", "seconds",
-                         "created"]
-    assert list(doc["rows"]["GL"]) == ["map_darknet", "map_voc11", "map_coco", "map75_coco", "map_coco_50_95",
-                                       "images", "ground_truth", "detections", "per_class", "subsets"]
+    assert list(doc) == ["format", "format_version", "model", "dataset", "thresholds", "bootstrap", "counts", "rows",
+                         "seconds", "created"]
+    assert list(doc["rows"]["GL"]) == ["map_darknet", "ci_darknet", "map_voc11", "map_coco", "map75_coco",
+                                       "map_coco_50_95", "images", "ground_truth", "detections", "per_class", "subsets"]
+    assert doc["bootstrap"] == {"replicates": 1000, "level": 0.95, "seed": 0, "strata": "subset"}
+    low, high = doc["rows"]["GL"]["ci_darknet"]
+    assert low <= doc["rows"]["GL"]["map_darknet"] <= high
     assert doc["rows"]["GL"]["per_class"][0]["class"] == 0 and doc["thresholds"]["max_det"] == 300
     assert sorted(p.name for p in tmp_path.iterdir()) == ["detections.coco.json", "examples", "ground_truth.coco.json",
                                                           "pr", "results.json"]  # nothing staged is left
@@ -153,7 +156,7 @@ def _fake_results(base: EvalResults, modality: str, method: str, gamma: float, a
     r["model"]["modality"] = modality
     r["dataset"]["method"], r["dataset"]["gamma"] = method, gamma
     for row in r["rows"].values():
-        row["map_darknet"] = ap
+        row["map_darknet"], row["ci_darknet"] = ap, [ap - 0.05, ap + 0.01]
     return EvalResults.from_json(r, "fake")
 
 
@@ -161,14 +164,23 @@ def test_table_iii_columns_and_formats(exported: dict[str, Path], eight_samples:
     base = evaluate(exported["checkpoint"], eight_samples, EvalSettings(split="train"), tmp_path / "e")
     results = [_fake_results(base, "fused", "discretized", 0.2, 0.9), _fake_results(base, "xyz", "reordered", 0.1, 0.8),
                _fake_results(base, "fused", "reordered", 0.1, 0.95), _fake_results(base, "rgb", "reordered", 0.1, 0.5)]
-    labels, names, cells = table(results)
+    parts = table(results)
+    labels, names, cells = parts.labels, parts.names, parts.cells
     assert labels == ["vision-only", "LiDAR-only", "fused (smooth)", "fused (gamma=0.2)"]
     assert names == ["GL"] and cells[0] == ["50.00", "80.00", "95.00", "90.00"]
-    md, csv_text, tex = to_markdown(labels, names, cells), to_csv(labels, names, cells), to_latex(labels, names, cells)
+    md, csv_text, tex = to_markdown(*parts), to_csv(*parts), to_latex(*parts)
     assert md.splitlines()[0] == "| test subset | vision-only | LiDAR-only | fused (smooth) | fused (gamma=0.2) |"
-    assert csv_text.splitlines()[1] == "GL,50.00,80.00,95.00,90.00"
-    assert r"\textbf{95.00}" in tex and r"$\gamma$=0.2" in tex
+    assert md.splitlines()[2] == ("| GL | 50.00 [45.00, 51.00] | 80.00 [75.00, 81.00] | 95.00 [90.00, 96.00] "
+                                  "| 90.00 [85.00, 91.00] |")
+    assert md.splitlines()[-1] == ("[low, high]: 95 % bootstrap interval over the test images (1000 replicates, "
+                                   "seed 0, stratified by subset).")
+    assert csv_text.splitlines()[1] == "GL,50.00,45.00,51.00,80.00,75.00,81.00,95.00,90.00,96.00,90.00,85.00,91.00"
+    assert r"\textbf{95.00} [90.00, 96.00]" in tex and r"$\gamma$=0.2" in tex
     assert column_label(results[0]) == "fused (gamma=0.2)"
+    # without intervals (--bootstrap 0, or results of version 1) the table is as it was
+    assert to_markdown(labels, names, cells).splitlines()[2] == "| GL | 50.00 | 80.00 | 95.00 | 90.00 |"
+    assert to_csv(labels, names, cells).splitlines()[1] == "GL,50.00,80.00,95.00,90.00"
+    assert r"\textbf{95.00} &" in to_latex(labels, names, cells)
 
 
 def test_cli_eval_of_several_models_prints_table_iii(exported: dict[str, Path], eight_samples: Path,
@@ -178,11 +190,18 @@ def test_cli_eval_of_several_models_prints_table_iii(exported: dict[str, Path], 
                        capture_output=True, text=True, check=False)
     assert r.returncode == 0, r.stderr
     assert "Table III" in r.stdout and (tmp_path / "table.tex").is_file()
+    assert "[low, high]: 95 % bootstrap interval" in r.stdout
     t = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "table", str(tmp_path / "last.pt"),
                         str(tmp_path / "m.onnx")],
                        capture_output=True, text=True, check=False)
     assert t.returncode == 0, t.stderr
-    assert "| GL |" in t.stdout
+    assert "| GL |" in t.stdout and "1000 replicates, seed 0" in t.stdout
+    off = tmp_path / "off"
+    r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "eval", str(exported["checkpoint"]), "--data",
+                        str(eight_samples), "--split", "train", "--bootstrap", "0", "--examples", "0", "-o", str(off)],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 0, r.stderr
+    assert read_results(off).bootstrap is None and "[" not in r.stdout.split("AP50:95 COCO |")[1]
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:

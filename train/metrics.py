@@ -128,11 +128,14 @@ def _match_kernel(det_boxes: np.ndarray, det_image: np.ndarray, gt_boxes: np.nda
 
 @dataclass
 class Curve:
-    """One class at one IoU threshold: detection scores best first, their TP flags, and the ground-truth count."""
+    """One class at one IoU threshold: detection scores best first, their TP flags, the ground-truth count, and
+    the image (index into the lists given to :func:`match`) of each detection, which the bootstrap of
+    ``fusion_eval.bootstrap`` reweights."""
 
     scores: np.ndarray
     tp: np.ndarray
     n_truth: int
+    image: np.ndarray
 
     def recall_precision(self) -> tuple[np.ndarray, np.ndarray]:
         """Cumulative recall and precision after each detection."""
@@ -180,7 +183,7 @@ def match(detections: Sequence[np.ndarray], truths: Sequence[np.ndarray], cls: i
     for f in flags:
         f = f[order]
         kept = f != DROPPED
-        curves.append(Curve(scores[order][kept], f[kept] == TP, n_truth))
+        curves.append(Curve(scores[order][kept], f[kept] == TP, n_truth, image[order][kept]))
     return curves
 
 
