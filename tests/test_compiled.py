@@ -50,10 +50,10 @@ def test_every_kernel_of_the_project_holds_interrupts():
     import importlib
     import pkgutil
 
-    import train
+    import fusion_train
 
     found = []
-    for package in (fusion_data, train):
+    for package in (fusion_data, fusion_train):
         for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
             if info.name.endswith(("benchmark", "__main__")):
                 continue
