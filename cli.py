@@ -398,9 +398,12 @@ def export_(
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Report folder (a stopped demo continues here)."),
+    out: Path | None = typer.Option(None, "--out", "-o", help="Report folder (a stopped demo continues here).",
+                                    show_default="runs/demo, runs/demo-seed<N> with --seed N"),
     quick: bool = typer.Option(False, "--quick", help="The smoke path: a tiny run in about a minute."),
     full: bool = typer.Option(False, "--full", help="The paper's settings: full model, 512x512 (for a GPU)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Another world (every recording's "
+                             "seed) and training seed; 0 is the run the README shows."),
     device: str = typer.Option("auto", "--device", help="cpu, cuda, cuda:N or auto."),
 ) -> None:
     """From nothing to Table III: synthesise flights, build the dataset, train fused, vision-only and LiDAR-only
@@ -413,7 +416,9 @@ def demo(
 
     if quick and full:
         raise ConfigError("choose --quick or --full, not both")
-    preset = load_preset("quick" if quick else "full" if full else "default")
+    preset = load_preset("quick" if quick else "full" if full else "default").replace(seed=seed)
+    if out is None:
+        out = Path("runs/demo" if seed == 0 else f"runs/demo-seed{seed}")
     dev = resolve_device(device)
     _say(banner(preset, dev, out))
     summary = run_demo(out, preset, dev, progress=_settings.progress, say=_say)

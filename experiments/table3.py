@@ -7,11 +7,14 @@ up-sampling), one fused model on each dataset. Every model is trained the
 same way and scored on the test split (recordings of their own seeds, see
 ``fusion_pipeline.plan.recording_plan``): rows GL, LL, CD, SUM, GL-D+SUM.
 
-    python experiments/table3.py --out runs/table3 [--size cpu|gpu|smoke] [--device auto]
+    python experiments/table3.py --out runs/table3 [--size cpu|gpu|smoke] [--seeds N] [--device auto]
 
-Stages that finished are not redone (rerun the same command after a stop);
-a folder that holds a run of another size is refused. Prints the table next
-to the paper's and writes it to OUT/table3.md.
+With ``--seeds N`` every model trains N times, with training seeds 0 .. N-1
+on the same data, and each cell is the mean and the standard deviation over
+the seeds (with one seed: the value). Stages that finished are not redone
+(rerun the same command after a stop; a larger N adds seeds to a finished
+run); a folder that holds a run of another size is refused. Prints the table
+next to the paper's and writes it to OUT/table3.md.
 """
 
 from __future__ import annotations
@@ -19,11 +22,13 @@ from __future__ import annotations
 import argparse
 import functools
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
 
-from fusion_eval.table import table, to_markdown
+from fusion_eval.results import EvalResults
+from fusion_eval.table import Table, table, to_markdown
 from fusion_pipeline.demo import claim_folder
 from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
 from fusion_pipeline.report import paper_table_markdown
@@ -52,25 +57,29 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/table3"))
     parser.add_argument("--size", choices=sorted(SIZES), default="cpu")
+    parser.add_argument("--seeds", type=int, default=1, help="training seeds per model (mean and std over them)")
     parser.add_argument("--device", default="auto")
     args = parser.parse_args()
+    if args.seeds < 1:
+        raise FusionError(f"--seeds {args.seeds}: at least 1")
     preset, device, out = SIZES[args.size], resolve_device(args.device), args.out
     claim_folder(out, preset)
     t0 = time.perf_counter()
     try:
         with sigterm_raises():
-            ours = run(out, preset, device)
+            ours = run(out, preset, device, args.seeds)
     except (KeyboardInterrupt, Interrupted) as err:
         raise Interrupted(f"stopped: finished stages and each model's last epoch are kept in {out}; "
                           "run the same command again to continue") from err
-    text = report(preset, device, ours, time.perf_counter() - t0)
+    text = report(preset, device, ours, time.perf_counter() - t0, args.seeds)
     (out / "table3.md").write_text(text, encoding="utf-8")
     print(text)
     return 0
 
 
-def run(out: Path, preset: DemoPreset, device: str) -> str:
-    """Synthesise, build the four datasets, train the six models and evaluate them; our table in Markdown."""
+def run(out: Path, preset: DemoPreset, device: str, seeds: int = 1) -> str:
+    """Synthesise, build the four datasets, train the six models with each seed and evaluate them; our table
+    in Markdown (mean and standard deviation over the seeds)."""
     synthesised = synthesise(out / "recordings", preset)
     say(synthesised.describe())
     datasets: dict[str, Path] = {}
@@ -78,21 +87,48 @@ def run(out: Path, preset: DemoPreset, device: str) -> str:
         built = build(out / "datasets" / name, preset.replace(method=method, gamma=gamma), synthesised.recordings)
         datasets[name] = built.path
         say(f"{name}: {built.describe()}")
-    # vision-only does not depend on the up-sampling: rgb and xyz train on the smooth dataset only
-    jobs = [TrainJob(f"{name} {modality}", datasets[name], modality, out / "runs" / name / modality)
-            for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
-    train_jobs(jobs, *train_settings(preset), device, False, say)
-    results = []
-    for name in BUILDS:
-        runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
-        results += evaluate(out / "eval" / name, datasets[name], runs, device).results.values()
-    return to_markdown(*table(results))
+    model_cfg, cfg = train_settings(preset)
+    per_seed = []
+    for seed in range(seeds):
+        folder = "" if seed == 0 else f"seed{seed}"  # seed 0 where a run without --seeds put its models
+        # vision-only does not depend on the up-sampling: rgb and xyz train on the smooth dataset only
+        jobs = [TrainJob(f"{name} {modality} seed {seed}", datasets[name], modality,
+                         out / "runs" / folder / name / modality)
+                for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
+        train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed}), device, False, say)
+        results = []
+        for name in BUILDS:
+            runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
+            results += evaluate(out / "eval" / folder / name, datasets[name], runs, device).results.values()
+        per_seed.append(results)
+    return to_markdown(*(seed_table(per_seed) if seeds > 1 else table(per_seed[0])))
 
 
-def report(preset: DemoPreset, device: str, ours: str, wall: float) -> str:
+def seed_table(per_seed: list[list[EvalResults]]) -> Table:
+    """Table III over seeds: each cell the mean and the standard deviation (ddof 1) of the seeds' values."""
+    tables = [table(results) for results in per_seed]
+    labels, names = tables[0].labels, tables[0].names
+    cells = []
+    for i in range(len(names)):
+        row = []
+        for j in range(len(labels)):
+            values = [float(t.cells[i][j]) for t in tables if t.cells[i][j] != "-"]
+            if not values:
+                row.append("-")
+            elif len(values) == 1:
+                row.append(f"{values[0]:.2f}")
+            else:
+                row.append(f"{statistics.mean(values):.2f} ± {statistics.stdev(values):.2f}")
+        cells.append(row)
+    return Table(labels, names, cells)
+
+
+def report(preset: DemoPreset, device: str, ours: str, wall: float, seeds: int = 1) -> str:
     """table3.md: our table, the paper's, the settings and the machine."""
+    over = f" (mean ± standard deviation over training seeds 0..{seeds - 1})" if seeds > 1 else ""
     return "\n".join([
-        f"# Table III on the synthetic world ({preset.name})", "", ours, "", "Paper (Table III):", "",
+        f"# Table III on the synthetic world ({preset.name})", "", f"mAP-50 (%){over}:", "", ours, "",
+        "Paper (Table III):", "",
         paper_table_markdown(), "",
         (f"Settings: {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, batch "
          f"{preset.batch}, {preset.optimizer} lr {preset.lr:g}; recordings per subset {preset.seconds}; "

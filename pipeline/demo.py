@@ -32,6 +32,7 @@ from fusion_pipeline.preset import DemoPreset
 from fusion_pipeline.report import write_report
 from fusion_pipeline.stages import build, evaluate, synthesise, train
 from fusion_train.pool import Say, sigterm_raises
+from pydantic import ValidationError
 
 from fusion_data.errors import Interrupted, StateError
 from fusion_data.files import atomic_write, check_out_dir, fs_error
@@ -125,8 +126,8 @@ def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress:
 
 def banner(preset: DemoPreset, device: str, out: Path) -> str:
     """The line a demo starts with: its preset, model, input, epochs, device and folder."""
-    return (f"fusion demo ({preset.name}): {preset.model} model, {preset.imgsz[0]}x{preset.imgsz[1]}, "
-            f"{preset.epochs} epochs, {device}; report in {out}")
+    return (f"fusion demo ({preset.name}, seed {preset.seed}): {preset.model} model, "
+            f"{preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, {device}; report in {out}")
 
 
 def claim_folder(out: Path, preset: DemoPreset) -> None:
@@ -137,14 +138,24 @@ def claim_folder(out: Path, preset: DemoPreset) -> None:
     wanted = preset.model_dump(mode="json")
     if marker.is_file():
         old = _read_marker(marker)
-        if old.get("preset") != wanted:
-            raise StateError(f"{out}: holds a demo of another size ({old.get('preset', {}).get('name')}); "
-                             f"choose another --out")
+        if not _same_preset(old.get("preset"), preset):
+            theirs = old.get("preset", {})
+            raise StateError(f"{out}: holds a demo of another size or seed ({theirs.get('name')}, seed "
+                             f"{theirs.get('seed', 0)}); choose another --out")
     try:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(marker, json.dumps({"preset": wanted}, indent=1))
     except OSError as err:
         raise fs_error(marker, err) from err
+
+
+def _same_preset(recorded: object, preset: DemoPreset) -> bool:
+    """Whether a marker's preset is ``preset``, a field it lacks (written before the field existed) taking
+    its default."""
+    try:
+        return DemoPreset.model_validate(recorded) == preset
+    except ValidationError:
+        return False
 
 
 def _read_marker(marker: Path) -> dict:

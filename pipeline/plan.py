@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fusion_pipeline.preset import DemoPreset
+from fusion_pipeline.preset import SEED_STRIDE, DemoPreset
 
 from fusion_data.dataset.format import SPLITS
 from fusion_data.subsets import SUBSETS, Subset
@@ -45,13 +45,19 @@ class PlannedRecording:
 
 
 def recording_plan(preset: DemoPreset) -> list[PlannedRecording]:
-    """Every recording of a demo size (see the module docstring), each with its own seed."""
+    """Every recording of a demo size (see the module docstring), each with its own seed.
+
+    The preset's seed moves every recording seed by :data:`~fusion_pipeline.preset.SEED_STRIDE`: another world
+    with the same plan (seed 0 is the README's).
+    """
     plan = []
+    base = SEED_STRIDE * preset.seed
     for i, subset in enumerate(SUBSETS):
         for j, split in enumerate(SPLITS):
             for k, layout in enumerate(preset.layouts):
                 for f, flight in enumerate(flights(split, k)):
-                    plan.append(PlannedRecording(subset, split, layout, flight, 1000 * (i + 1) + 100 * j + 10 * k + f,
+                    plan.append(PlannedRecording(subset, split, layout, flight,
+                                                 base + 1000 * (i + 1) + 100 * j + 10 * k + f,
                                                  recording_seconds(preset, split)))
     return plan
 

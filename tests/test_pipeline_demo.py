@@ -140,8 +140,22 @@ def test_claim_folder_notes_the_preset_and_refuses_another(tmp_path: Path) -> No
     demo.claim_folder(out, quick)
     assert json.loads((out / "demo.json").read_text()) == {"preset": quick.model_dump(mode="json")}
     demo.claim_folder(out, quick)  # the same preset again: the run continues
-    with pytest.raises(StateError, match=r"run: holds a demo of another size \(quick\); choose another --out"):
+    with pytest.raises(StateError, match=r"run: holds a demo of another size or seed \(quick, seed 0\); "
+                                         r"choose another --out"):
         demo.claim_folder(out, quick.replace(epochs=4))
+    with pytest.raises(StateError, match=r"another size or seed"):
+        demo.claim_folder(out, quick.replace(seed=1))
+
+
+def test_claim_folder_accepts_a_marker_written_before_the_seed_existed(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    quick = load_preset("quick")
+    older = {k: v for k, v in quick.model_dump(mode="json").items() if k != "seed"}
+    (out / "demo.json").write_text(json.dumps({"preset": older}))
+    demo.claim_folder(out, quick)  # seed 0 is what that run drew
+    with pytest.raises(StateError, match=r"another size or seed"):
+        demo.claim_folder(out, quick.replace(seed=2))
 
 
 def test_claim_folder_refuses_a_broken_marker_and_a_file_as_the_folder(tmp_path: Path) -> None:
@@ -156,4 +170,20 @@ def test_claim_folder_refuses_a_broken_marker_and_a_file_as_the_folder(tmp_path:
 
 def test_banner_names_preset_model_input_epochs_device_and_folder() -> None:
     line = demo.banner(load_preset("quick"), "cpu", Path("runs/x"))
-    assert line == "fusion demo (quick): nano model, 128x96, 3 epochs, cpu; report in runs/x"
+    assert line == "fusion demo (quick, seed 0): nano model, 128x96, 3 epochs, cpu; report in runs/x"
+
+
+@pytest.mark.parametrize(("args", "folder", "seed"), [((), "runs/demo", 0), (("--seed", "3"), "runs/demo-seed3", 3),
+                                                      (("--seed", "3", "--out", "x"), "x", 3)])
+def test_demo_seed_reaches_the_preset_and_picks_its_own_folder(monkeypatch, args, folder, seed) -> None:
+    from fusion_cli import cli
+
+    seen = {}
+
+    def fake_run_demo(out, preset, device, progress, say):
+        seen.update(out=out, preset=preset)
+        return demo.DemoSummary(Path(out), "| table |", {}, 0.0)
+
+    monkeypatch.setattr(demo, "run_demo", fake_run_demo)
+    assert cli.run(["demo", "--quick", "--device", "cpu", *args]) == 0
+    assert seen["out"] == Path(folder) and seen["preset"] == load_preset("quick").replace(seed=seed)

@@ -7,7 +7,7 @@ import json
 
 import pytest
 from fusion_pipeline.plan import FLIGHT_PATTERNS, MIN_SECONDS, recording_plan
-from fusion_pipeline.preset import load_preset
+from fusion_pipeline.preset import MAX_SEED, load_preset
 
 from fusion_data.synth.world import FLIGHTS
 
@@ -54,3 +54,13 @@ def test_recording_plan_gives_every_recording_its_own_seed_and_rotates_val_and_t
     for split in ("train", "val", "test"):  # the preset's seconds per subset, unless recordings hit the minimum
         lengths = [r.seconds for r in plan if r.split == split and r.subset == "GL"]
         assert sum(lengths) == pytest.approx(max(preset.seconds[split], len(lengths) * MIN_SECONDS))
+
+
+def test_a_demo_seed_draws_other_recordings_with_the_same_plan() -> None:
+    preset = load_preset("default")
+    zero, one = recording_plan(preset), recording_plan(preset.replace(seed=1))
+    assert [(r.name, r.seconds) for r in one] == [(r.name, r.seconds) for r in zero]
+    assert [r.seed for r in one] == [r.seed + 10_000 for r in zero]
+    assert not {r.seed for r in one} & {r.seed for r in zero}
+    last = recording_plan(preset.replace(seed=MAX_SEED))
+    assert max(r.seed for r in last) < 2**32  # the synthesiser's limit

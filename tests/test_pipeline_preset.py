@@ -28,8 +28,9 @@ EARLIER = {
 @pytest.mark.parametrize("name", sorted(EARLIER))
 def test_shipped_presets_hold_the_demos_sizes_in_the_same_order(name: str) -> None:
     dumped = load_preset(name).model_dump(mode="json")
+    assert dumped.pop("seed") == 0  # the world the README shows
     assert dumped == EARLIER[name]
-    assert list(dumped) == list(EARLIER[name])  # demo.json of earlier runs compares equal, key for key
+    assert list(dumped) == list(EARLIER[name])
 
 
 def test_train_settings_give_adam_a_cosine_schedule_and_sgd_darknets_steps() -> None:
@@ -41,6 +42,7 @@ def test_train_settings_give_adam_a_cosine_schedule_and_sgd_darknets_steps() -> 
     model_cfg, cfg = train_settings(load_preset("full"))
     assert model_cfg.name == "full" and (cfg.optimizer, cfg.burn_in, cfg.schedule) == ("sgd", 1000, "step")
     assert cfg.augment.hflip == 0.5  # the training config's default augmentations
+    assert cfg.seed == 0 and train_settings(load_preset("quick").replace(seed=3))[1].seed == 3
 
 
 def test_a_preset_file_by_path_loads_and_an_unknown_key_names_the_file(tmp_path: Path) -> None:
