@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from fusion_eval.results import read_results
 from fusion_eval.rows import ROWS
 from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
 from fusion_pipeline.stages import build, evaluate, synthesise
@@ -51,6 +52,8 @@ VARIANTS: dict[str, tuple[int, dict[str, Any], str]] = {
                              "flips and zoom without shift; a zoom moves the scene in range"),
     "k40-flip-hsv": (40, {**_FLIP, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
                      "flips and colour jitter (RGB only)"),
+    "k40-flip-camdrop": (40, {**_FLIP, "camera_dropout": 0.25},
+                         "flips; a quarter of the fused model's samples with a dark camera"),
 }
 COLUMNS = ["variant", "k", "seed", "modality", "best_val", *ROWS, "epochs", "seconds"]
 
@@ -143,14 +146,25 @@ def _append(path: Path, row: dict[str, Any]) -> None:
 
 
 def study_markdown(path: Path) -> str:
-    """study.csv as a Markdown table, one row per model, with what each variant tests."""
+    """study.csv as a Markdown table, one row per model, with what each variant tests and the SUM row's 95 %
+    bootstrap interval from the model's results.json."""
     rows = _rows(path)
-    lines = ["| variant | what it tests | k | seed | model | best val | " + " | ".join(ROWS) + " |",
-             "|---|---|---|---|---|---|" + "---|" * len(ROWS)]
+    lines = ["| variant | what it tests | k | seed | model | best val | " + " | ".join(ROWS) + " | SUM 95 % |",
+             "|---|---|---|---|---|---|" + "---|" * (len(ROWS) + 1)]
     for r in rows:
         lines.append(f"| {r['variant']} | {VARIANTS[r['variant']][2]} | {r['k']} | {r['seed']} | {r['modality']} "
-                     f"| {r['best_val']} | " + " | ".join(r[name] or "-" for name in ROWS) + " |")
+                     f"| {r['best_val']} | " + " | ".join(r[name] or "-" for name in ROWS)
+                     + f" | {_sum_interval(path.parent, r)} |")
     return "\n".join(lines)
+
+
+def _sum_interval(out: Path, row: dict[str, str]) -> str:
+    """The SUM row's interval of one model, ``lo-hi`` in percent (``-`` without one)."""
+    results = out / "eval" / row["variant"] / f"seed{row['seed']}" / row["modality"] / "results.json"
+    if not results.is_file():
+        return "-"
+    ci = read_results(results).rows["SUM"].ci_darknet
+    return "-" if ci is None else f"{100 * ci[0]:.1f}-{100 * ci[1]:.1f}"
 
 
 if __name__ == "__main__":  # the training processes are spawned: they import this file

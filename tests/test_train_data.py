@@ -569,3 +569,21 @@ def test_range_zoom_on_the_encoding_matches_metres():
     np.testing.assert_array_equal(valid, xyz[..., 0] > 0)  # no data stays no data
     np.testing.assert_allclose(got, augment.range_zoom(decode_xyz(png)[0], 1.3), atol=0.0051)
     assert augment.range_zoom(png, 1.0) is png
+
+
+def test_camera_dropout_darkens_the_fused_image_and_keeps_xyz_targets_and_padding(flat):
+    plain = train_set(flat, "fused")
+    dark = train_set(flat, "fused", AugmentConfig(**{**NO_AUG, "camera_dropout": 1.0}))
+    pad = NORM.rgb_pad
+    for i in range(len(plain)):
+        x, t, _ = plain[i]
+        dx, dt, _ = dark[(i, 2)]
+        np.testing.assert_array_equal(dx[3:].numpy(), x[3:].numpy())  # XYZ as without it
+        torch.testing.assert_close(dt, t)
+        np.testing.assert_array_equal(dx[:3, 8:56].numpy(), 0.0)  # the image: black
+        np.testing.assert_allclose(dx[:3, :8].numpy(), pad, atol=1e-6)  # the letterbox padding: kept
+    half = train_set(flat, "fused", AugmentConfig(**{**NO_AUG, "camera_dropout": 0.5}))
+    darkened = [bool((half[(i, e)][0][:3, 8:56] == 0).all()) for e in range(8) for i in range(len(plain))]
+    assert 0 < sum(darkened) < len(darkened)
+    rgb = train_set(flat, "rgb", AugmentConfig(**{**NO_AUG, "camera_dropout": 1.0}))
+    assert torch.equal(rgb[(0, 2)][0], train_set(flat, "rgb")[0][0])  # a vision-only model keeps its camera

@@ -196,10 +196,10 @@ class DetectionDataset(torch.utils.data.Dataset):
             rng = np.random.default_rng([self.seed, epoch, index])
             if cfg.mosaic and rng.random() < cfg.mosaic:
                 others = rng.integers(0, len(self.rows), 3)
-                parts = [self._flipped_raw(int(i), rng, cfg) for i in (index, *others)]
+                parts = [self._augmented_raw(int(i), rng, cfg) for i in (index, *others)]
                 bgr, png, boxes = augment.mosaic(parts, self.imgsz, rng, cfg.xyz_zoom == "range")
             else:
-                bgr, png, boxes = self._flipped_raw(index, rng, cfg)
+                bgr, png, boxes = self._augmented_raw(index, rng, cfg)
                 scale, shift = augment.random_affine((bgr.shape[1], bgr.shape[0]), self.imgsz, rng, cfg.scale,
                                                      cfg.translate)
                 bgr, png, boxes = augment.affine(bgr, png, boxes, scale, shift, self.imgsz)
@@ -218,11 +218,14 @@ class DetectionDataset(torch.utils.data.Dataset):
             t[:, 4] = boxes[:, 4] - boxes[:, 2]
         return x, torch.from_numpy(t), index
 
-    def _flipped_raw(self, index: int, rng: np.random.Generator,
+    def _augmented_raw(self, index: int, rng: np.random.Generator,
                      cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A sample at the dataset's size, maybe mirrored, and for a fused model maybe with a dark camera."""
         bgr, png, boxes = self._raw(index)
         if cfg.hflip and rng.random() < cfg.hflip:
             bgr, png, boxes = augment.hflip(bgr, png, boxes)
+        if self.modality == "fused" and cfg.camera_dropout and rng.random() < cfg.camera_dropout:
+            bgr = np.zeros_like(bgr)  # a camera that sees nothing; the warp that follows adds the padding
         return bgr, png, boxes
 
 
