@@ -85,8 +85,9 @@ class AugmentConfig(StrictModel):
     exposure: float = Field(1.5, ge=1, description="RGB brightness factor in [1/e, e].")
     mosaic: float = Field(0.0, ge=0, le=1, description="Probability of a 2x2 mosaic of four samples.")
     camera_dropout: float = Field(0.0, ge=0, le=1, description="Probability that a fused model's sample shows "
-                                  "a camera that sees nothing (RGB black before the letterbox, as in complete darkness), so that it also "
-                                  "learns to find the target from XYZ alone (modality dropout).")
+                                  "a camera that sees nothing (RGB black before the letterbox, as in complete "
+                                  "darkness), so that it also learns to find the target from XYZ alone (modality "
+                                  "dropout).")
     xyz_zoom: Literal["keep", "range"] = Field(
         "keep", description="What a zoom does to XYZ: keep: coordinates keep their values (a bigger target at the "
         "same range); range: the scene as if at 1/zoom its range (X, forward, divided by the zoom; Y and Z kept).")
