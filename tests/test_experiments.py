@@ -33,16 +33,50 @@ def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path) 
     again = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu"],
                            capture_output=True, text=True, check=False, timeout=600)
     assert again.returncode == 0 and "epochs in" not in again.stdout
-    # a second training seed adds six models and makes every cell a mean and a standard deviation
-    seeds = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu",
-                            "--seeds", "2"], capture_output=True, text=True, check=False, timeout=600)
-    assert seeds.returncode == 0, seeds.stderr[-3000:]
-    assert seeds.stdout.count("epochs in") == 6 and (out / "eval" / "seed1" / "smooth" / "xyz").is_dir()
-    two = (out / "table3.md").read_text().split("Paper (Table III):")[0]
-    assert "over training seeds 0..1" in two and "| SUM | " in two
-    sum_row = next(line for line in two.splitlines() if line.startswith("| SUM |"))
-    assert all(" ± " in cell or cell.strip() == "-" for cell in sum_row.split("|")[2:-1])
     # another size into the same folder is refused before anything is written
     other = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "cpu", "--device", "cpu"],
                            capture_output=True, text=True, check=False, timeout=600)
     assert other.returncode == 2 and "another size" in other.stderr and other.stderr.count("\n") == 1
+
+
+def _table3():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("table3", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_seeds_train_every_model_per_seed_in_its_own_folders_and_average_the_cells(tmp_path: Path,
+                                                                                  monkeypatch) -> None:
+    from types import SimpleNamespace
+
+    from fusion_eval.table import Table
+
+    table3 = _table3()
+    trained, scored = [], []
+    monkeypatch.setattr(table3, "synthesise", lambda folder, preset: SimpleNamespace(recordings=(),
+                                                                                       describe=lambda: ""))
+    monkeypatch.setattr(table3, "build", lambda folder, preset, recordings: SimpleNamespace(
+        path=folder, describe=lambda: ""))
+    monkeypatch.setattr(table3, "train_jobs", lambda jobs, model_cfg, cfg, *rest: trained.append(
+        (cfg.seed, sorted(str(j.run.relative_to(tmp_path)) for j in jobs))))
+
+    def evaluate(folder, dataset, runs, device):
+        scored.append(str(folder.relative_to(tmp_path)))
+        return SimpleNamespace(results={m: (len(scored), m) for m in runs})
+
+    monkeypatch.setattr(table3, "evaluate", evaluate)
+    # a stand-in table: one column per model, the value of seed s is 10 * (s + 1) (seed 0's four evaluations
+    # come first), "-" in the GL-D+SUM row
+    monkeypatch.setattr(table3, "table", lambda results: Table(
+        [m for _, m in results], ["SUM", "GL-D+SUM"],
+        [[f"{10.0 * (1 + (results[0][0] - 1) // 4):.2f}"] * len(results), ["-"] * len(results)]))
+    text = table3.run(tmp_path, table3.SIZES["smoke"], "cpu", seeds=3)
+    assert [seed for seed, _ in trained] == [0, 1, 2]
+    assert "runs/smooth/xyz" in trained[0][1] and "runs/seed2/gamma=1/fused" in trained[2][1]
+    assert all(len(runs) == 6 for _, runs in trained)
+    assert scored[:4] == ["eval/smooth", "eval/gamma=0.1", "eval/gamma=0.2", "eval/gamma=1"]
+    assert scored[4] == "eval/seed1/smooth"
+    assert "| SUM | 20.00 ± 10.00 |" in text and "| GL-D+SUM | - |" in text

@@ -22,33 +22,6 @@ def _demo(*args: str) -> subprocess.CompletedProcess:
                           check=False, timeout=600)
 
 
-@pytest.mark.slow
-def test_quick_demo_from_nothing_to_table_iii(tmp_path: Path) -> None:
-    out = tmp_path / "demo"
-    r = _demo("--quick", "--out", str(out), "--device", "cpu")
-    assert r.returncode == 0, r.stderr[-3000:]
-    for n, stage in enumerate(("synthesise", "build", "train", "evaluate", "write the report"), 1):
-        assert f"[{n}/5] {stage}" in r.stdout
-    table = r.stdout.split("Table III (mAP-50, %):")[1].strip().splitlines()
-    assert table[0] == "| test subset | vision-only | LiDAR-only | fused (gamma=0.1) |"
-    assert [line.split("|")[1].strip() for line in table[2:7]] == ["GL", "LL", "CD", "SUM", "GL-D+SUM"]
-    assert "total" in r.stdout
-    readme = (out / "README.md").read_text()
-    assert "| GL-D+SUM |" in readme and "## Settings" in readme and "## Time per stage" in readme
-    assert (out / "preview.png").is_file() and (out / "table.tex").is_file()
-    assert all(f"(eval/fused/examples/{s}_best_" in readme for s in ("GL", "LL", "CD", "GL-D"))
-    for modality in ("rgb", "xyz", "fused"):
-        results = json.loads((out / "eval" / modality / "results.json").read_text())
-        assert results["model"]["modality"] == modality and results["dataset"]["split"] == "test"
-        assert set(results["counts"]) == {"GL", "LL", "CD", "GL-D"}
-        assert (out / "eval" / modality / "pr" / "GL-D+SUM.png").is_file()
-    # a finished demo is not redone; another size into the same folder is refused
-    again = _demo("--quick", "--out", str(out), "--device", "cpu")
-    assert again.returncode == 0 and "(0 written now)" in again.stdout and "done before" in again.stdout
-    other = _demo("--out", str(out), "--device", "cpu")
-    assert other.returncode == 2 and "another size" in other.stderr and other.stderr.count("\n") == 1
-
-
 def _processes_with(marker: str) -> list[int]:
     """PIDs of the live processes whose environment holds ``marker`` (Linux /proc)."""
     pids = []
@@ -76,13 +49,14 @@ except Interrupted as err:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs Linux /proc")
-def test_sigterm_during_parallel_training_stops_every_process_and_the_demo_continues(tmp_path: Path) -> None:
+def test_quick_demo_stopped_in_training_leaves_no_process_and_continues_to_table_iii(tmp_path: Path) -> None:
+    """One quick demo for the whole chain: SIGTERM while the models train, then the same command finishes."""
     import os
     import signal
     import uuid
 
     out, marker = tmp_path / "demo", f"FUSION_TEST_{uuid.uuid4().hex}"
+    proc_fs = Path("/proc/self/environ").exists()  # finding the training processes needs Linux /proc
     proc = subprocess.Popen([sys.executable, "-c", RUN_QUICK_DEMO, str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, marker: "1"})
     assert proc.stdout is not None and proc.stderr is not None
@@ -90,18 +64,43 @@ def test_sigterm_during_parallel_training_stops_every_process_and_the_demo_conti
         if "at a time" in line:
             break
     time.sleep(3)  # the training processes are up
-    assert len(_processes_with(marker)) >= 2
+    assert not proc_fs or len(_processes_with(marker)) >= 2
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 130
     assert proc.stderr.read() == (f"error: stopped in stage 3 (train): finished stages and each model's last "
                                   f"epoch are kept in {out}; run the same command again to continue\n")
     deadline = time.time() + 10
-    while _processes_with(marker) and time.time() < deadline:
+    while proc_fs and _processes_with(marker) and time.time() < deadline:
         time.sleep(0.2)
-    assert not _processes_with(marker), "training processes outlived the demo"
+    assert not proc_fs or not _processes_with(marker), "training processes outlived the demo"
+    r = _demo("--quick", "--out", str(out), "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "(0 written now)" in r.stdout  # the recordings of the stopped run were kept
+    _check_quick_demo(out, r)
+
+
+def _check_quick_demo(out: Path, r: subprocess.CompletedProcess) -> None:
+    """The stages, the printed table, the report folder and the per-model results of a finished quick demo;
+    a second run redoes nothing and a demo of another size into the folder is refused."""
+    for n, stage in enumerate(("synthesise", "build", "train", "evaluate", "write the report"), 1):
+        assert f"[{n}/5] {stage}" in r.stdout
+    table = r.stdout.split("Table III (mAP-50, %):")[1].strip().splitlines()
+    assert table[0] == "| test subset | vision-only | LiDAR-only | fused (gamma=0.1) |"
+    assert [line.split("|")[1].strip() for line in table[2:7]] == ["GL", "LL", "CD", "SUM", "GL-D+SUM"]
+    assert "total" in r.stdout
+    readme = (out / "README.md").read_text()
+    assert "| GL-D+SUM |" in readme and "## Settings" in readme and "## Time per stage" in readme
+    assert (out / "preview.png").is_file() and (out / "table.tex").is_file()
+    assert all(f"(eval/fused/examples/{s}_best_" in readme for s in ("GL", "LL", "CD", "GL-D"))
+    for modality in ("rgb", "xyz", "fused"):
+        results = json.loads((out / "eval" / modality / "results.json").read_text())
+        assert results["model"]["modality"] == modality and results["dataset"]["split"] == "test"
+        assert set(results["counts"]) == {"GL", "LL", "CD", "GL-D"}
+        assert (out / "eval" / modality / "pr" / "GL-D+SUM.png").is_file()
     again = _demo("--quick", "--out", str(out), "--device", "cpu")
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "(0 written now)" in again.stdout and "Table III" in again.stdout
+    assert again.returncode == 0 and "(0 written now)" in again.stdout and "done before" in again.stdout
+    other = _demo("--out", str(out), "--device", "cpu")
+    assert other.returncode == 2 and "another size" in other.stderr and other.stderr.count("\n") == 1
 
 
 @dataclass(frozen=True)
