@@ -98,7 +98,10 @@ def _settings(preset: DemoPreset, counts: dict[Subset, dict[str, int]]) -> list[
              f"recording; samples per subset and split: {counts}"),
             (f"- models: {p.model}, input {p.imgsz[0]}x{p.imgsz[1]}, {p.epochs} epochs, batch "
              f"{p.batch}, {p.optimizer} lr {p.lr:g}, validation every {p.val_every} epochs; "
-             "best checkpoint by val mAP-50 evaluated on test")]
+             "best checkpoint by val mAP-50 evaluated on test"),
+            "- augmentation (over the training config's defaults): "
+            + (", ".join(f"{k} {v}" for k, v in p.augment.items()) or "the defaults"),
+            f"- seed: {p.seed} (`fusion demo --seed N` draws another world and training seed)"]
 
 
 def _figures(out: Path, modality: str) -> list[str]:
