@@ -23,7 +23,7 @@ import csv
 import functools
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from fusion_eval.results import read_results
 from fusion_eval.rows import ROWS
@@ -39,21 +39,36 @@ from fusion_data.errors import FusionError, Interrupted
 _OFF = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
 _FLIP = {"hflip": 0.5}
 _ZOOM = {"scale": 0.25, "translate": 0.1}
-#: name -> (k, augmentation over the demo's, what it tests)
-VARIANTS: dict[str, tuple[int, dict[str, Any], str]] = {
-    "k20-none": (20, {}, "the demo's recipe"),
-    "k40-none": (40, {}, "the paper's accumulation (400 ms)"),
-    "k20-flip": (20, _FLIP, "horizontal flips at the demo's k"),
-    "k40-flip": (40, _FLIP, "horizontal flips"),
-    "k40-flip-zoom": (40, {**_FLIP, **_ZOOM}, "flips, zoom and shift; XYZ keeps its values"),
-    "k40-flip-zoom-range": (40, {**_FLIP, **_ZOOM, "xyz_zoom": "range"},
-                            "flips, zoom and shift; a zoom moves the scene in range"),
-    "k40-flip-scale-range": (40, {**_FLIP, "scale": 0.25, "xyz_zoom": "range"},
-                             "flips and zoom without shift; a zoom moves the scene in range"),
-    "k40-flip-hsv": (40, {**_FLIP, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
-                     "flips and colour jitter (RGB only)"),
-    "k40-flip-camdrop": (40, {**_FLIP, "camera_dropout": 0.25},
-                         "flips; a quarter of the fused model's samples with a dark camera"),
+#: An average of the weights over about two epochs (200 steps of the demo's 1664), ramped up over the first 100.
+_EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
+
+
+class Variant(NamedTuple):
+    """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings."""
+
+    k: int
+    augment: dict[str, Any]
+    tests: str
+    train: dict[str, Any] = {}  # noqa: RUF012 - a NamedTuple default, never changed
+
+
+VARIANTS: dict[str, Variant] = {
+    "k20-none": Variant(20, {}, "the demo's recipe"),
+    "k40-none": Variant(40, {}, "the paper's accumulation (400 ms)"),
+    "k20-flip": Variant(20, _FLIP, "horizontal flips at the demo's k"),
+    "k40-flip": Variant(40, _FLIP, "horizontal flips"),
+    "k40-flip-zoom": Variant(40, {**_FLIP, **_ZOOM}, "flips, zoom and shift; XYZ keeps its values"),
+    "k40-flip-zoom-range": Variant(40, {**_FLIP, **_ZOOM, "xyz_zoom": "range"},
+                                   "flips, zoom and shift; a zoom moves the scene in range"),
+    "k40-flip-scale-range": Variant(40, {**_FLIP, "scale": 0.25, "xyz_zoom": "range"},
+                                    "flips and zoom without shift; a zoom moves the scene in range"),
+    "k40-flip-hsv": Variant(40, {**_FLIP, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
+                            "flips and colour jitter (RGB only)"),
+    "k40-flip-camdrop": Variant(40, {**_FLIP, "camera_dropout": 0.25},
+                                "flips; a quarter of the fused model's samples with a dark camera"),
+    "k40-flip-ema": Variant(40, _FLIP, "flips; validation and test with an average of the weights (EMA)", _EMA),
+    "k40-flip-camdrop-ema": Variant(40, {**_FLIP, "camera_dropout": 0.25}, "flips, dark-camera samples and EMA",
+                                    _EMA),
 }
 COLUMNS = ["variant", "k", "seed", "modality", "best_val", *ROWS, "epochs", "seconds"]
 
@@ -90,11 +105,10 @@ def main() -> int:
     return 0
 
 
-def variant_preset(variant: str, seed: int) -> tuple[DemoPreset, int]:
-    """The default demo's preset with the variant's k and augmentation, and the training seed."""
-    k, augment, _ = VARIANTS[variant]
-    base = load_preset("default")
-    return base.replace(k=k, augment={**_OFF, **augment}), seed
+def variant_preset(variant: str) -> tuple[DemoPreset, dict[str, Any]]:
+    """The default demo's preset with the variant's k and augmentation, and its other training settings."""
+    v = VARIANTS[variant]
+    return load_preset("default").replace(k=v.k, augment={**_OFF, **v.augment}), v.train
 
 
 def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities: list[Modality],
@@ -104,13 +118,13 @@ def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities
     todo = [m for m in modalities if (variant, str(seed), m) not in done]
     if not todo:
         return
-    preset, seed = variant_preset(variant, seed)
+    preset, settings = variant_preset(variant)
     synthesised = synthesise(recordings, load_preset("default"))
     dataset = build(out / "datasets" / f"k{preset.k}", preset, synthesised.recordings).path
     folder = out / "runs" / variant / f"seed{seed}"
     jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m) for m in todo]
     model_cfg, cfg = train_settings(preset)
-    results = train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed}), device, False, say)
+    results = train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed, **settings}), device, False, say)
     scored = evaluate(out / "eval" / variant / f"seed{seed}", dataset, {j.modality: j.run for j in jobs},
                       device).results
     for job in (r.job for r in results):
@@ -152,7 +166,7 @@ def study_markdown(path: Path) -> str:
     lines = ["| variant | what it tests | k | seed | model | best val | " + " | ".join(ROWS) + " | SUM 95 % |",
              "|---|---|---|---|---|---|" + "---|" * (len(ROWS) + 1)]
     for r in rows:
-        lines.append(f"| {r['variant']} | {VARIANTS[r['variant']][2]} | {r['k']} | {r['seed']} | {r['modality']} "
+        lines.append(f"| {r['variant']} | {VARIANTS[r['variant']].tests} | {r['k']} | {r['seed']} | {r['modality']} "
                      f"| {r['best_val']} | " + " | ".join(r[name] or "-" for name in ROWS)
                      + f" | {_sum_interval(path.parent, r)} |")
     return "\n".join(lines)

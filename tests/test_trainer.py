@@ -159,3 +159,22 @@ def test_train_is_a_thin_function_over_the_trainer() -> None:
     assert params == ["dataset", "modality", "model_cfg", "cfg", "out", "device", "weights", "resume", "anchors",
                       "progress", "say", "tensorboard", "epochs"]
     assert trainer_module.TrainSummary.__dataclass_fields__.keys() >= {"best_map50", "last", "best", "rank"}
+
+
+@pytest.mark.parametrize("ramp", [1, 100, 2000])
+def test_ema_decay_ramps_up_over_ema_ramp_updates(ramp: int) -> None:
+    import math
+
+    import torch
+    from fusion_train.schedule import ModelEMA
+
+    model = torch.nn.Linear(1, 1, bias=False)
+    torch.nn.init.constant_(model.weight, 0.0)
+    ema = ModelEMA(model, 0.99, ramp=ramp)
+    torch.nn.init.constant_(model.weight, 1.0)
+    expected = 0.0
+    for n in range(1, 6):
+        ema.update(model)
+        d = 0.99 * (1 - math.exp(-n / ramp))
+        expected = d * expected + (1 - d) * 1.0
+        assert float(ema.model.weight) == pytest.approx(expected, rel=1e-6)

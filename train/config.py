@@ -109,6 +109,8 @@ class TrainConfig(StrictModel):
     grad_clip: float = Field(10.0, ge=0, description="Max gradient norm (0: off).")
     ema: bool = Field(False, description="Keep an exponential moving average of the weights for validation.")
     ema_decay: float = Field(0.9999, gt=0, lt=1)
+    ema_ramp: int = Field(2000, ge=1, description="Updates over which the EMA decay ramps up to ema_decay "
+                          "(decay x (1 - exp(-updates / ema_ramp)); 2000 as ultralytics, for long runs).")
     amp: Literal["auto", "on", "off"] = Field("auto", description="Mixed precision (auto: on for CUDA).")
     loss: LossConfig = Field(default_factory=LossConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)

@@ -37,16 +37,16 @@ class Schedule:
 class ModelEMA:
     """Exponential moving average of the weights (and BN statistics), decay ramped up over the first updates."""
 
-    def __init__(self, model: nn.Module, decay: float, updates: int = 0) -> None:
+    def __init__(self, model: nn.Module, decay: float, updates: int = 0, ramp: int = 2000) -> None:
         self.model = deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
-        self.decay, self.updates = decay, updates
+        self.decay, self.updates, self.ramp = decay, updates, ramp
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         self.updates += 1
-        d = self.decay * (1 - math.exp(-self.updates / 2000))
+        d = self.decay * (1 - math.exp(-self.updates / self.ramp))
         for ema_v, v in zip(self.model.state_dict().values(), model.state_dict().values(), strict=True):
             if ema_v.dtype.is_floating_point:
                 ema_v.mul_(d).add_(v.detach(), alpha=1 - d)

@@ -351,7 +351,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.device.type == "cuda"
                                            and not torch.cuda.is_bf16_supported())
         self.optimizer = make_optimizer(self.model, cfg)
-        self.ema = ModelEMA(self.model, cfg.ema_decay) if cfg.ema else None
+        self.ema = ModelEMA(self.model, cfg.ema_decay, ramp=cfg.ema_ramp) if cfg.ema else None
         if resumed is not None:
             self._restore(resumed)
         self.net = self.dist.wrap(self.model, self.device)
