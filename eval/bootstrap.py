@@ -18,12 +18,15 @@ tests check it against ``mean_ap`` on such lists). Only a true positive
 widens the recall, and the envelope at a true positive is the best precision
 at a true positive at or after it, so a replicate needs its weighted counts
 at the true positives only: the TPs as a cumulative sum of their images'
-weights, the FPs ranked before each TP as one matrix product (replicates x
-images) @ (images x TPs) of per-image counts. A replicate's cost grows with
-the true positives, not with the detections: 288 images in 4 subsets with 300
-detections each, 1000 replicates, took 0.2 s with one target per image and
-1.0 s with ten (two classes) on two busy CPU cores, where the cumulative sums
-over every detection took 14 s for the same intervals.
+weights, and the FPs ranked before each TP either as one matrix product
+(replicates x images) @ (images x TPs) of per-image counts, or as a
+cumulative sum of the FPs' image weights read at each TP, whichever touches
+fewer numbers for the class (images x TPs against FPs): the table for a test
+split of a few hundred images, the sum for thousands of images with many
+true positives, whose table would not fit in memory. 288 images in 4 subsets
+with 300 detections each, 1000 replicates, took 0.2 s with one target per
+image and 1.0 s with ten (two classes) on two busy CPU cores, where the
+cumulative sums over every detection took 14 s for the same intervals.
 
 Each row reweights the one curve of all images, the images outside the row
 weighted 0 (their removal leaves the order of the others, so the row's own
@@ -60,31 +63,51 @@ class ClassCounts:
 
     Attributes:
         tp_image: (m,) the image of each true positive, in the curve's order.
-        fp_before: (images, m) per image, its false positives ranked before each true positive.
         truth: (images,) per image, its ground-truth boxes of the class.
+        fp_image: (f,) the image of each false positive, in the curve's order.
+        fp_count: (m,) the false positives ranked before each true positive.
+        fp_before: (images, m) per image, its false positives ranked before each true positive; None where
+            that table would hold more numbers than there are false positives (then the FPs are summed).
     """
 
     tp_image: np.ndarray
-    fp_before: np.ndarray
     truth: np.ndarray
+    fp_image: np.ndarray
+    fp_count: np.ndarray
+    fp_before: np.ndarray | None
+
+    def weighted_fp(self, weights: np.ndarray) -> np.ndarray:
+        """(replicates, m) the weighted false positives ranked before each true positive."""
+        if self.fp_before is not None:
+            return weights @ self.fp_before
+        summed = np.zeros((len(weights), len(self.fp_image) + 1))
+        np.cumsum(weights[:, self.fp_image], axis=1, out=summed[:, 1:])
+        return summed[:, self.fp_count]
 
 
-def class_counts(curve: Curve, truth: np.ndarray) -> ClassCounts:
-    """The counts of one class from its darknet curve and its ground-truth boxes per image."""
+def class_counts(curve: Curve, truth: np.ndarray, table: bool | None = None) -> ClassCounts:
+    """The counts of one class from its darknet curve and its ground-truth boxes per image; ``table`` forces
+    the per-image table on or off (None: the cheaper, see the module docstring)."""
     tp = curve.tp.astype(bool)
-    tps_before = np.cumsum(tp)[~tp]  # an FP after s TPs ranks before TP s, s + 1, ...
-    grid = np.zeros((len(truth), int(tp.sum()) + 1))
-    np.add.at(grid, (curve.image[~tp], tps_before), 1.0)
-    return ClassCounts(curve.image[tp], np.cumsum(grid, axis=1)[:, :-1], truth.astype(float))
+    fp_count = np.cumsum(~tp)[tp]
+    if table is None:
+        table = len(truth) * int(tp.sum()) <= int((~tp).sum())
+    fp_before = None
+    if table:
+        tps_before = np.cumsum(tp)[~tp]  # an FP after s TPs ranks before TP s, s + 1, ...
+        grid = np.zeros((len(truth), int(tp.sum()) + 1))
+        np.add.at(grid, (curve.image[~tp], tps_before), 1.0)
+        fp_before = np.cumsum(grid, axis=1)[:, :-1]
+    return ClassCounts(curve.image[tp], truth.astype(float), curve.image[~tp], fp_count, fp_before)
 
 
 def all_class_counts(dets: Sequence[np.ndarray], truths: Sequence[np.ndarray], n_classes: int,
-                     iou: float = 0.5) -> list[ClassCounts]:
+                     iou: float = 0.5, table: bool | None = None) -> list[ClassCounts]:
     """The counts of every class over all the images (darknet matching at ``iou``); the inputs as
-    :func:`row_intervals`'."""
+    :func:`row_intervals`', ``table`` as :func:`class_counts`'."""
     dets = [d[:, :6] for d in dets]
     return [class_counts(match(dets, truths, c, (iou,))[0],
-                         np.array([int((t[:, 0] == c).sum()) if len(t) else 0 for t in truths]))
+                         np.array([int((t[:, 0] == c).sum()) if len(t) else 0 for t in truths]), table)
             for c in range(n_classes)]
 
 
@@ -94,7 +117,7 @@ def weighted_ap(counts: ClassCounts, weights: np.ndarray) -> np.ndarray:
     n_truth = weights @ counts.truth
     step = weights[:, counts.tp_image]  # each TP widens the recall by its image's weight / n_truth
     ctp = np.cumsum(step, axis=1)
-    precision = ctp / np.maximum(ctp + weights @ counts.fp_before, np.finfo(float).tiny)
+    precision = ctp / np.maximum(ctp + counts.weighted_fp(weights), np.finfo(float).tiny)
     envelope = np.maximum.accumulate(precision[:, ::-1], axis=1)[:, ::-1]
     return np.divide((step * envelope).sum(axis=1), n_truth, out=np.full(len(weights), np.nan), where=n_truth > 0)
 
@@ -150,7 +173,8 @@ def row_intervals(dets: Sequence[np.ndarray], truths: Sequence[np.ndarray], subs
     weights = resample_weights(subset_of, replicates, seed)
     masks = {name: np.isin(subset_of, list(subsets)) for name, subsets in rows.items()}
     maps = {name: np.empty(replicates) for name in rows}
-    columns = max([len(truths), *(len(c.tp_image) for c in classes)])
+    columns = max([len(truths), *(len(c.tp_image) + (0 if c.fp_before is not None else len(c.fp_image))
+                                  for c in classes)])
     chunk = max(1, _CHUNK_BYTES // (8 * columns))
     for start in range(0, replicates, chunk):
         w = weights[start:start + chunk]

@@ -51,10 +51,11 @@ def test_each_detection_of_a_curve_knows_its_image() -> None:
             (i, float(s)) for i, d in enumerate(dets) for s in d[d[:, 5] == c, 4])
 
 
-def test_the_replicate_of_all_ones_is_the_point_estimate() -> None:
+@pytest.mark.parametrize("table", [True, False, None])
+def test_the_replicate_of_all_ones_is_the_point_estimate(table: bool | None) -> None:
     for seed in range(4):
         dets, truths, subset_of = random_case(seed)
-        classes = all_class_counts(dets, truths, 3)
+        classes = all_class_counts(dets, truths, 3, table=table)
         for subsets in rows_for(set(subset_of.tolist())).values():
             mask = np.isin(subset_of, subsets)
             idx = np.nonzero(mask)[0]
@@ -62,11 +63,13 @@ def test_the_replicate_of_all_ones_is_the_point_estimate() -> None:
             assert weighted_map(classes, mask[None, :].astype(float))[0] == pytest.approx(expected, abs=1e-12)
 
 
-def test_a_replicate_scores_as_its_images_repeated() -> None:
+@pytest.mark.parametrize("table", [True, False])
+def test_a_replicate_scores_as_its_images_repeated(table: bool) -> None:
+    """Both ways of counting the false positives (the per-image table, the summed weights) score the same."""
     rng = np.random.default_rng(7)
     for seed in range(4):
         dets, truths, _ = random_case(seed, images=30)
-        classes = all_class_counts(dets, truths, 3)
+        classes = all_class_counts(dets, truths, 3, table=table)
         for _ in range(5):
             w = rng.integers(0, 4, len(truths))
             repeated = [i for i in range(len(truths)) for _ in range(w[i])]
