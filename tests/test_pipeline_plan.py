@@ -12,11 +12,12 @@ from fusion_pipeline.preset import MAX_SEED, load_preset
 from fusion_data.synth.world import FLIGHTS
 
 PRESETS = ("quick", "default", "full")
-#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan, as the demo has always planned it:
-#: a changed name, seed or length would make other recordings (and other figures) than the published ones.
+#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since its recordings grew by
+#: 0.2 s for k = 40): a changed name, seed or length would make other recordings (and other figures) than the
+#: published ones.
 PLAN_DIGESTS = {
     "quick": "7d31f7014269783eb635fce3349e38e81cf756eba0cbac995e30782218b45645",
-    "default": "03f51ebf256608777555a21f066caf0b90420a492427b10810a08ced9076ff36",
+    "default": "926b8de330c887af4993c671e0a22d8802cac412e1a40fcf56367dfb9b5ea98d",
     "full": "e792ea3af3e864dcedf80a0fb2bffcc5c7fbf29dea5262cf0e546d6c70d9d702",
 }
 

@@ -11,14 +11,16 @@ from fusion_data.errors import ConfigError
 
 NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
 ALL_LAYOUTS = ["field", "street", "forest", "hangar"]
-#: The sizes the demo had before its presets became YAML files (what a run folder's demo.json holds).
+#: The demo's sizes (what a run folder's demo.json holds): quick and full as before the presets became YAML
+#: files; default since the training recipe study (k = 40, flips and range zooms, recordings 0.2 s longer).
 EARLIER = {
     "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.5}, "k": 10, "model": "nano",
               "imgsz": [128, 96], "epochs": 3, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 3,
               "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ["field"]},
-    "default": {"name": "default", "seconds": {"train": 24.0, "val": 6.0, "test": 8.0}, "k": 20, "model": "nano",
+    "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
                 "imgsz": [320, 192], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
-                "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ALL_LAYOUTS},
+                "method": "discretized", "gamma": 0.1,
+                "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"}, "layouts": ALL_LAYOUTS},
     "full": {"name": "full", "seconds": {"train": 120.0, "val": 30.0, "test": 40.0}, "k": 40, "model": "full",
              "imgsz": [512, 512], "epochs": 100, "batch": 16, "lr": 0.001, "optimizer": "sgd", "val_every": 1,
              "method": "discretized", "gamma": 0.1, "augment": {}, "layouts": ALL_LAYOUTS},

@@ -1,7 +1,10 @@
 # About a quarter of an hour on a 2-core CPU: the nano model at 320x192 in all four scene layouts.
 name: default
-seconds: {train: 24.0, val: 6.0, test: 8.0}  # recording per subset and split, shared over layouts and flights
-k: 20
+# Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
+# 2.2 s per test recording, of which k = 40 scans at 100 Hz (the paper's 400 ms) leave 1.3 s and 1.8 s of
+# frames: 832 / 208 / 288 samples, as many as at the k = 20 of earlier versions.
+seconds: {train: 27.2, val: 6.8, test: 8.8}
+k: 40
 model: nano
 imgsz: [320, 192]
 epochs: 16
@@ -11,8 +14,9 @@ optimizer: adam
 val_every: 2
 method: discretized
 gamma: 0.1
-# No augmentation: measured at about 600 steps of the nano model (an earlier, smaller default), flips and zooms
-# cost more than they give. Val mAP-50 (%) of the fused model at epoch 8: none 28.9 (of a 16-epoch run), flips
-# only 6.6 and zoom + shift only 0.9 (8-epoch runs), all default augmentations 0.01 (16 epochs).
-augment: {hflip: 0.0, scale: 0.0, translate: 0.0, hue: 0.0, saturation: 1.0, exposure: 1.0}
+# Flips and zooms, a zoom moving the scene in range (XYZ as a sensor would see it nearer or farther); no shift
+# and no colour jitter. Measured by experiments/recipe_study.py on this preset's recordings (EXPERIMENTS.md,
+# "The training recipe"): flips took LiDAR-only from 6.5 to 63-69 % test SUM (k = 40, two seeds), and the range
+# zoom took fused from 55 to 63 % (one seed).
+augment: {hflip: 0.5, scale: 0.25, translate: 0.0, hue: 0.0, saturation: 1.0, exposure: 1.0, xyz_zoom: range}
 layouts: [field, street, forest, hangar]
