@@ -27,6 +27,7 @@ from fusion_train.config import Modality
 from fusion_data import __version__
 from fusion_data.subsets import Subset
 from fusion_data.synth.config import Flight, Format, ImageEncoding, LayoutChoice, LidarMessage
+from fusion_data.upsampling import Method
 
 if TYPE_CHECKING:
     from fusion_data.bench import BenchReport
@@ -185,7 +186,7 @@ def build_dataset(
     split: Literal["train", "val", "test"] | None = typer.Option(None, "--split",
                                                                     help="Split of the recordings given here."),
     k: int | None = typer.Option(None, "--k", help="Scans accumulated per frame.", show_default="40"),
-    method: Literal["original", "reordered", "discretized"] | None = typer.Option(
+    method: Method | None = typer.Option(
         None, "--method", help="Up-sampling method.", show_default="discretized"),
     gamma: float | None = typer.Option(None, "--gamma", help="Discretisation (pixels).", show_default="0.1"),
     kernel: int | None = typer.Option(None, "--kernel", help="Up-sampling window l.", show_default="5"),

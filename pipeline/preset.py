@@ -16,6 +16,7 @@ from pydantic_core import PydanticCustomError
 
 from fusion_data.config import StrictModel, load_model, resolve_preset, validate
 from fusion_data.synth.config import Layout
+from fusion_data.upsampling import Method
 
 if TYPE_CHECKING:
     from fusion_train.config import ModelConfig, TrainConfig
@@ -44,7 +45,7 @@ class DemoPreset(StrictModel):
     lr: float = Field(gt=0)
     optimizer: Literal["sgd", "adam"]
     val_every: int = Field(ge=1, description="Validate every this many epochs (and after the last).")
-    method: Literal["original", "reordered", "discretized"] = "discretized"
+    method: Method = "discretized"
     gamma: float = Field(0.1, gt=0)
     augment: dict[str, float | str] = Field(default_factory=dict, description="Augmentations that differ from the "
                                       "training config's defaults.")

@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from fusion_data.config import StrictModel
+from fusion_data.upsampling import Method
 
 
 class TargetModel(StrictModel):
@@ -92,7 +93,7 @@ class BuildConfig(StrictModel):
     """Everything a build does, recorded in dataset.yaml."""
 
     k: int = Field(40, ge=1, description="LiDAR scans accumulated per frame")
-    method: Literal["original", "reordered", "discretized"] = "discretized"
+    method: Method = "discretized"
     gamma: float = Field(0.1, gt=0, description="discretisation step in pixels: 1/n for a whole n")
     kernel: int = Field(5, ge=1, description="up-sampling window in pixels: odd")
     kd_cap: float = Field(0.05, gt=0, allow_inf_nan=False)

@@ -34,9 +34,8 @@ from typing import Literal
 import numpy as np
 
 from fusion_data.compiled import kernel
+from fusion_data.upsampling import METHODS, Method
 
-Method = Literal["original", "reordered", "discretized"]
-METHODS: tuple[str, ...] = ("original", "reordered", "discretized")
 #: K_r treats distances below this (metres) as this, so a coordinate of exactly 0 has a finite weight.
 KR_FLOOR_M = 1e-3
 
