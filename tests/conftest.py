@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
 
 from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.recorder import SynthSummary, synthesize
+
+# A test run started in the background of a shell without job control inherits SIGINT ignored, and Python then
+# never raises KeyboardInterrupt: the Ctrl-C tests would test nothing. Catching it again here also gives the
+# processes the tests start the default disposition (an exec keeps an ignored signal ignored, not a caught one).
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL_DATA = ROOT.parent / "shared" / "data" / "real"
