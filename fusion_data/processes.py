@@ -61,31 +61,45 @@ def _interrupt(signum: int, frame: object) -> None:
 
 @contextmanager
 def interrupts_deferred() -> Iterator[None]:
-    """Within, Ctrl-C and SIGTERM wait: a signal that arrives is delivered when the block ends.
+    """Within, Ctrl-C and SIGTERM wait until the block is done (a second one does not), then stop as they would
+    have: the handler they had is called, and where there was none they raise KeyboardInterrupt.
 
-    For work that must not be cut in the middle by an exception it cannot pass on (numba's compiler calls
-    back into Python through ctypes, which prints and drops a KeyboardInterrupt raised there, so the
-    Ctrl-C would be lost). Only in the main thread; nested blocks defer to the outermost one.
+    For work that must not be cut in the middle: an epoch's checkpoints and log, written together; numba's
+    compiler, which calls back into Python through ctypes, where a KeyboardInterrupt is printed and dropped.
+    A signal that was ignored stays ignored. Only in the main thread; a nested block defers to the outermost.
     """
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is _record:
+    global _pending
+    if threading.current_thread() is not threading.main_thread() or _pending is not None:
         yield
         return
-    _arrived.clear()
-    previous = {s: signal.signal(s, _record) for s in (signal.SIGINT, signal.SIGTERM)}
+    _pending = []
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for signum, handler in previous.items():
+        if handler != signal.SIG_IGN:
+            signal.signal(signum, _defer)
     try:
         yield
     finally:
+        arrived, _pending = _pending, None
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-        for arrived in dict.fromkeys(_arrived):
-            signal.raise_signal(arrived)  # now handled as it would have been without the block
+    if arrived:
+        handler = previous[signal.Signals(arrived[0])]
+        if callable(handler):
+            handler(arrived[0], None)
+        else:
+            raise KeyboardInterrupt(f"signal {signal.Signals(arrived[0]).name}")
 
 
-_arrived: list[int] = []
+#: The signals that arrived in the current deferred block; None outside one.
+_pending: list[int] | None = None
 
 
-def _record(signum: int, frame: object) -> None:
-    _arrived.append(signum)
+def _defer(signum: int, frame: object) -> None:
+    if _pending:  # the second one: the user insists
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+    if _pending is not None:
+        _pending.append(signum)
 
 
 def stop_processes(processes: Iterable[BaseProcess], grace_s: float = 0.0) -> None:

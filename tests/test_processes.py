@@ -118,3 +118,26 @@ def test_sigterm_in_a_deferred_block_raises_as_ctrl_c_after_it():
     with sigterm_raises(), pytest.raises(KeyboardInterrupt, match="SIGTERM"), interrupts_deferred():
         signal.raise_signal(signal.SIGTERM)
         time.sleep(0.01)
+
+
+def test_a_second_signal_in_a_deferred_block_stops_at_once_and_an_ignored_one_stays_ignored():
+    from fusion_data.processes import interrupts_deferred
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt, match="SIGINT"), interrupts_deferred():
+        signal.raise_signal(signal.SIGINT)
+        time.sleep(0.01)
+        reached.append("after the first")
+        signal.raise_signal(signal.SIGINT)  # the user insists
+        time.sleep(0.01)
+        reached.append("after the second")
+    assert reached == ["after the first"]
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with interrupts_deferred():
+            assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)
+            time.sleep(0.01)
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # nothing raised, nothing changed
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -27,11 +27,8 @@ Distributed: see :mod:`fusion_train.distributed`; rank 0 validates and writes.
 from __future__ import annotations
 
 import math
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -56,7 +53,7 @@ from torch import nn
 
 from fusion_data.errors import ConfigError, InputError, Interrupted, StateError
 from fusion_data.files import atomic_write, check_out_dir, fs_error, yaml_dump
-from fusion_data.processes import sigterm_raises
+from fusion_data.processes import interrupts_deferred, sigterm_raises
 
 __all__ = ["RunState", "TrainOptions", "TrainSummary", "Trainer", "available_cpus", "resolve_device", "train",
            "validate"]
@@ -267,7 +264,7 @@ class Trainer:
         self.history.append(record.row())
         payload = {**self.identity, **self.state.to_checkpoint(), **self._weights(), "rng": rng_state(),
                    "val_map50": record.val_map50}
-        with _deferred_interrupts():  # a Ctrl-C here stops the run once the epoch is saved
+        with interrupts_deferred():  # a Ctrl-C here stops the run once the epoch is saved
             if improved or not self.data.val_rows:
                 save_checkpoint(self.out / "best.pt", payload)
             write_log(self.out / "log.csv", self.history)
@@ -486,30 +483,3 @@ def validate(model: nn.Module, data: DetectionDataset, cfg: TrainConfig, amp: bo
     finally:
         model.train(was_training)
     return mean_ap(dets, [truths(data, i) for i in range(len(data))], len(data.ds.classes), 0.5)[0]
-
-
-@contextmanager
-def _deferred_interrupts() -> Iterator[None]:
-    """Ctrl-C and SIGTERM wait until the block is done (a second one does not), then stop the run.
-
-    Keeps an epoch's checkpoints, log and the record of what ``last.pt`` holds together when the user stops a
-    run while they are written. Only in the main thread; elsewhere the block runs as it is.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    received: list[int] = []
-
-    def defer(signum: int, frame: object) -> None:
-        if received:
-            raise KeyboardInterrupt(f"signal {signum}")
-        received.append(signum)
-
-    previous = {s: signal.signal(s, defer) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if received:
-        raise KeyboardInterrupt(f"signal {received[0]}")
