@@ -29,7 +29,6 @@ from fusion_data.files import atomic_write, check_out_dir, os_error_cause
 _ORDER = {"rgb": 0, "xyz": 1, "fused": 2}
 
 
-
 @dataclass(frozen=True)
 class Intervals:
     """The intervals of a table's cells: per row and column ``(low, high)`` in percent (None where a cell has

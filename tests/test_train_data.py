@@ -587,3 +587,24 @@ def test_camera_dropout_darkens_the_fused_image_and_keeps_xyz_targets_and_paddin
     assert 0 < sum(darkened) < len(darkened)
     rgb = train_set(flat, "rgb", AugmentConfig(**{**NO_AUG, "camera_dropout": 1.0}))
     assert torch.equal(rgb[(0, 2)][0], train_set(flat, "rgb")[0][0])  # a vision-only model keeps its camera
+
+
+def test_mosaic_range_zoom_moves_each_quadrant_by_its_own_scale():
+    """Each quadrant shows its sample at a smaller scale than the whole canvas would: farther away, so its X
+    (range) grows by the ratio of the two letterbox scales, and Y and Z stay."""
+    xyz = np.zeros((48, 64, 3), np.float32)
+    xyz[10:30, 20:40] = (20.0, 1.5, -0.5)
+    parts = [(np.zeros((48, 64, 3), np.uint8), xyz, np.zeros((0, 5)))] * 4
+    kept = augment.mosaic(parts, (64, 64), np.random.default_rng(4))[1]
+    moved = augment.mosaic(parts, (64, 64), np.random.default_rng(4), range_zoom_xyz=True)[1]
+    has = kept[..., 0] > 0
+    assert has.any()
+    np.testing.assert_array_equal(moved[..., 0] > 0, has)
+    np.testing.assert_array_equal(moved[has, 1:], kept[has, 1:])
+    ratios = np.unique(np.round(moved[has, 0].astype(np.float64) / kept[has, 0], 3))
+    full = augment.letterbox_params((64, 48), (64, 64))[0]
+    rng = np.random.default_rng(4)
+    cx, cy = int(rng.uniform(0.25, 0.75) * 64), int(rng.uniform(0.25, 0.75) * 64)
+    cells = [(cx, cy), (64 - cx, cy), (cx, 64 - cy), (64 - cx, 64 - cy)]
+    expected = np.array([full / augment.letterbox_params((64, 48), c)[0] for c in cells])
+    assert all(np.isclose(expected, r, rtol=1e-3).any() and r > 1 for r in ratios)
