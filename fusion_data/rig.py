@@ -25,6 +25,7 @@ from fusion_data.camera_models import (
 )
 from fusion_data.config import StrictModel, load_model, resolve_preset
 from fusion_data.errors import ConfigError
+from fusion_data.lidar_models import Lidar
 
 #: How far a configured rotation may be from orthonormal before it is taken for a typo.
 ROTATION_TOLERANCE = 1e-3
@@ -89,15 +90,6 @@ class Camera(StrictModel):
         fisheye model); the coefficient vectors are OpenCV's too.
         """
         return camera_info_distortion(self.model, self.params)
-
-
-class Lidar(StrictModel):
-    """The LiDAR: a Livox Mid-40 style sensor with a circular field of view."""
-
-    model: Literal["livox-mid40"] = "livox-mid40"
-    fov_deg: float = Field(38.4, gt=0, lt=180)
-    points_per_second: int = Field(100_000, gt=0)
-    scan_rate_hz: float = Field(100.0, gt=0)
 
 
 class Transform(StrictModel):
@@ -186,7 +178,8 @@ class Rig(StrictModel):
     topics: Topics
     frames: Frames = Field(default_factory=Frames)
     camera: Camera
-    lidar: Lidar = Field(default_factory=Lidar)
+    lidar: Lidar = Field(default_factory=lambda: Lidar.model_validate("livox-mid40"),
+                         description="a preset name or the sensor's kind and angles (default: the paper's Mid-40)")
     extrinsics: Extrinsics
     time_offsets: TimeOffsets = Field(default_factory=TimeOffsets)
 

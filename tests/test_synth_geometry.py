@@ -169,7 +169,7 @@ def test_rendered_target_pixels_lie_in_the_box():
         for shape in white.bodies["target"][0]:
             shape.material = Material((1.0, 1.0, 1.0), shape.material.reflectivity)
         cams = [CameraSim(RIG.camera, Scene(w), T_body_cam, np.random.default_rng(0)) for w in (world, white)]
-        truth = TruthRecorder(cams[0], invert(T_CAM_LIDAR), RIG.lidar.fov_deg, {})
+        truth = TruthRecorder(cams[0], invert(T_CAM_LIDAR), RIG.lidar, {})
         for t in (0.3, 1.1):
             with_t = cams[0].render(t, np.random.default_rng(7))
             without = cams[1].render(t, np.random.default_rng(7))

@@ -74,7 +74,7 @@ def synthetic_input(k: int = 40, seed: int = 0, rig: Rig | None = None) -> tuple
     world = build_world("GL", "line", seed, "field")
     scene = Scene(world)
     T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
-    lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg, rig.lidar.points_per_second,
+    lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg or 0.0, rig.lidar.points_per_second,
                   np.random.default_rng(seed))
     period = 1.0 / rig.lidar.scan_rate_hz
     n = round(rig.lidar.points_per_second * period)

@@ -174,7 +174,7 @@ class _Recorder:
         self.T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
         self.T_lidar_cam = invert(rig.extrinsics.T_cam_lidar.matrix())
         self.camera = CameraSim(rig.camera, scene, self.T_body_lidar @ self.T_lidar_cam, r_noise)
-        self.lidar = Mid40(scene, self.world.detector, self.T_body_lidar, rig.lidar.fov_deg,
+        self.lidar = Mid40(scene, self.world.detector, self.T_body_lidar, rig.lidar.fov_deg or 0.0,
                            rig.lidar.points_per_second, r_lidar)
         self.enc = MessageEncoder(profile_of(cfg.format))
         self.writer = open_writer(cfg.format, path, cfg.compression)
@@ -198,7 +198,7 @@ class _Recorder:
             "flight_params": {k: v for k, v in self.world.flight.items() if k != "dark_background"},
             "config": cfg.model_dump(mode="json"), "rig": rig.model_dump(mode="json"),
         }
-        self.truth = TruthRecorder(self.camera, self.T_lidar_cam, rig.lidar.fov_deg, header)
+        self.truth = TruthRecorder(self.camera, self.T_lidar_cam, rig.lidar, header)
 
     def _open_streams(self, r_time: np.random.Generator) -> None:
         """Register the topics and draw every stream's sample times and transport latencies."""

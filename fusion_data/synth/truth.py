@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from fusion_data.dataset.sidecar import write_truth
+from fusion_data.lidar_models import Lidar
 from fusion_data.synth.camera import (
     SUPERSAMPLE,
     CameraSim,
@@ -53,11 +54,11 @@ def _silhouette(trace: Trace) -> np.ndarray:
 class TruthRecorder:
     """Collects the per-frame ground truth and writes the sidecar atomically."""
 
-    def __init__(self, camera: CameraSim, T_lidar_cam: np.ndarray, fov_deg: float, header: dict[str, Any]) -> None:
+    def __init__(self, camera: CameraSim, T_lidar_cam: np.ndarray, lidar: Lidar, header: dict[str, Any]) -> None:
         self.camera = camera
         self.scene = camera.scene
         self.T_lidar_cam = T_lidar_cam
-        self.half_fov = fov_deg / 2
+        self.lidar = lidar
         self.header = header
         self.frames: list[dict[str, Any]] = []
 
@@ -110,7 +111,7 @@ class TruthRecorder:
             "box_full": _round(box_full),
             "visible_pixels": round(n_visible, 3),
             "visible_fraction": fraction,
-            "in_lidar_fov": angle <= self.half_fov,
+            "in_lidar_fov": bool(self.lidar.in_view(c_lidar[None])[0]),
             "lidar_angle_deg": round(angle, 3),
             "lidar_points": int(lidar_points),
             "distance_m": round(float(np.linalg.norm(centre_cam)), 4),
