@@ -65,8 +65,12 @@ class Row:
 
 
 def synthetic_input(k: int = 40, seed: int = 0, rig: Rig | None = None) -> tuple[list[Scan], PoseTrajectory, int, Rig]:
-    """k scans of the synthetic world from a detector flying a line, its trajectory, the frame time."""
-    from fusion_data.synth.lidar import Mid40
+    """k scans of the synthetic world from a detector flying a line, its trajectory, the frame time.
+
+    The scans are the rig's LiDAR's (any kind, :func:`fusion_data.synth.lidar.sim_lidar`), one scan
+    period apart from 1 s on; the frame time is half a period after the last scan's stamp.
+    """
+    from fusion_data.synth.lidar import sim_lidar
     from fusion_data.synth.scene import Scene
     from fusion_data.synth.world import build_world
 
@@ -74,10 +78,9 @@ def synthetic_input(k: int = 40, seed: int = 0, rig: Rig | None = None) -> tuple
     world = build_world("GL", "line", seed, "field")
     scene = Scene(world)
     T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
-    lidar = Mid40(scene, world.detector, T_body_lidar, rig.lidar.fov_deg or 0.0, rig.lidar.points_per_second,
-                  np.random.default_rng(seed))
-    period = 1.0 / rig.lidar.scan_rate_hz
-    n = round(rig.lidar.points_per_second * period)
+    lidar = sim_lidar(scene, world.detector, T_body_lidar, rig.lidar, np.random.default_rng(seed))
+    period = rig.lidar.scan_period_s
+    n = lidar.points_per_scan
     t0 = 1.0
     scans = []
     for j in range(k):

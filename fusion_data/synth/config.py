@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from fusion_data.config import StrictModel
+from fusion_data.lidar_models import PRESETS
 from fusion_data.subsets import Subset
 
 Flight = Literal["hover", "line", "square", "circle"]
@@ -22,7 +23,7 @@ LayoutChoice = Literal["auto", Layout]
 """A layout, or ``auto``: one picked from the seed."""
 Format = Literal["bag", "mcap", "db3", "mcap-ros1"]
 LidarMessage = Literal["custom", "pointcloud2"]
-"""Livox CustomMsg or sensor_msgs/PointCloud2 (PointXYZRTLT)."""
+"""A Livox sensor's messages: Livox CustomMsg or sensor_msgs/PointCloud2 (PointXYZRTLT)."""
 ImageEncoding = Literal["raw", "jpeg"]
 """sensor_msgs/Image bgra8 or CompressedImage jpeg."""
 
@@ -57,11 +58,26 @@ class SynthConfig(StrictModel):
     duration_s: float = Field(10.0, gt=0, le=3600)
     seed: int = Field(0, ge=0, lt=2**32)
     format: Format = Field("bag", description="bag: ROS1; mcap / db3: ROS2 bag directory; mcap-ros1: bare MCAP")
-    lidar_msg: LidarMessage = Field("custom", description="Livox CustomMsg or PointCloud2")
+    lidar_msg: LidarMessage = Field(
+        "custom", description="a Livox LiDAR's messages: Livox CustomMsg or PointCloud2 (PointXYZRTLT); a spinning "
+        "LiDAR always publishes PointCloud2 as velodyne_pointcloud does (x, y, z, intensity, ring, time), "
+        "CustomMsg being Livox-only"
+    )
     image: ImageEncoding = Field("raw", description="sensor_msgs/Image bgra8 or CompressedImage jpeg")
     jpeg_quality: int = Field(90, ge=1, le=100)
     compression: Literal["none", "lz4", "bz2"] = Field("none", description="ROS1 bag chunk compression")
     rig: str = Field("bit-mid40-zed2", description="rig preset name or YAML path")
+    lidar: str | None = Field(
+        None, description="a LiDAR preset (" + ", ".join(PRESETS) + ") that replaces the rig's LiDAR for this "
+        "recording: its scan pattern, rates and points per second; null: the rig's own"
+    )
     start_time_ns: int = Field(1_717_243_200_000_000_000, gt=0, description="clock at the first message")
     world: WorldOptions = Field(default_factory=WorldOptions)
     rates: Rates = Field(default_factory=Rates)
+
+    @field_validator("lidar")
+    @classmethod
+    def _lidar_preset(cls, v: str | None) -> str | None:
+        if v is not None and v not in PRESETS:
+            raise ValueError(f"unknown LiDAR preset {v!r} (presets: {', '.join(PRESETS)})")
+        return v

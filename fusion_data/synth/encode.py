@@ -8,6 +8,11 @@ fast path byte for byte against rosbags.
 
 ROS1 packs a CustomPoint in 19 bytes. CDR aligns every point's leading uint32
 to 4 bytes, so points sit 20 bytes apart with no padding after the last one.
+
+PointCloud2 messages take any packed structured array: the field table is
+read off its dtype. Two layouts are defined here, livox_ros_driver2's
+PointXYZRTLT and velodyne_pointcloud's PointXYZIRT (what a spinning LiDAR
+publishes).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion_data.ingest.decode import CUSTOM_POINT
+from fusion_data.ingest.decode import CUSTOM_POINT, POINT_FIELD_TYPES
 from fusion_data.ingest.typestore import LIVOX_ROS1, LIVOX_ROS2, Profile, typestore
 
 #: One Livox CustomPoint as ROS1 packs it (19 bytes), the layout the decoder reads.
@@ -33,14 +38,17 @@ CUSTOM_POINT_CDR = np.dtype(
 
 #: PointCloud2 layout of livox_ros_driver2's PointXYZRTLT (packed, 26 bytes):
 #: timestamp is the absolute point time in nanoseconds, as a float64.
-LIVOX_PC2_FIELDS = (
-    ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7),
-    ("tag", 16, 2), ("line", 17, 2), ("timestamp", 18, 8),
-)
 LIVOX_PC2_DTYPE = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
      ("tag", "u1"), ("line", "u1"), ("timestamp", "<f8")]
 )
+#: PointCloud2 layout of velodyne_pointcloud's PointXYZIRT (packed, 22 bytes): ring is the laser
+#: (0 the lowest), time the point's time in seconds after the header stamp.
+VELODYNE_PC2_DTYPE = np.dtype(
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"), ("time", "<f4")]
+)
+#: sensor_msgs/PointField datatype of each numpy type (``f4`` -> FLOAT32 = 7).
+POINT_FIELD_CODES = {kind: code for code, kind in POINT_FIELD_TYPES.items()}
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
 
@@ -189,15 +197,20 @@ class MessageEncoder:
         return CDR_LE_HEADER + bytes(body) + raw[: max(0, 20 * n - 1)]
 
     def pointcloud2(self, stamp_ns: int, frame_id: str, seq: int, cloud: np.ndarray) -> bytes:
-        """sensor_msgs/PointCloud2 (height 1) from a structured array of dtype :data:`LIVOX_PC2_DTYPE`."""
+        """sensor_msgs/PointCloud2 (height 1, dense) from a little-endian structured array of scalar fields,
+        e.g. of dtype :data:`LIVOX_PC2_DTYPE` or :data:`VELODYNE_PC2_DTYPE`; its fields are the dtype's."""
         t = self.types
-        fields = [t["sensor_msgs/msg/PointField"](name=name, offset=off, datatype=dt, count=1)
-                  for name, off, dt in LIVOX_PC2_FIELDS]
-        data = np.frombuffer(np.ascontiguousarray(cloud, dtype=LIVOX_PC2_DTYPE).tobytes(), np.uint8)
+        layout = cloud.dtype
+        fields = []
+        for name in layout.names or ():
+            kind, offset = layout.fields[name][:2]  # type: ignore[index]
+            fields.append(t["sensor_msgs/msg/PointField"](
+                name=name, offset=offset, datatype=POINT_FIELD_CODES[f"{kind.kind}{kind.itemsize}"], count=1))
+        data = np.frombuffer(np.ascontiguousarray(cloud).tobytes(), np.uint8)
         return self._serialize(
             t["sensor_msgs/msg/PointCloud2"](
                 header=self.header(stamp_ns, frame_id, seq), height=1, width=len(cloud), fields=fields,
-                is_bigendian=False, point_step=LIVOX_PC2_DTYPE.itemsize,
-                row_step=LIVOX_PC2_DTYPE.itemsize * len(cloud), data=data, is_dense=True,
+                is_bigendian=False, point_step=layout.itemsize,
+                row_step=layout.itemsize * len(cloud), data=data, is_dense=True,
             )
         )

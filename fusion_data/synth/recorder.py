@@ -6,8 +6,12 @@ Streams and their clocks, as on the real drone:
   CameraInfo with the same stamp; stamps jitter by a fraction of a
   millisecond and arrive 25-35 ms late (exposure, rectification, USB);
 - LiDAR scans at the rig's rate (100 Hz), header stamp = timebase = time of
-  the first point, per-point offsets 10 us apart; logged 1-3 ms after the
-  scan ends;
+  the first point, per-point offsets (10 us apart on the Mid-40); logged 1-3 ms
+  after the scan ends. A Livox sensor writes CustomMsg or PointCloud2
+  (PointXYZRTLT) as ``lidar_msg`` says, a spinning one PointCloud2 as
+  velodyne_pointcloud does (PointXYZIRT, its no-return beams left out).
+  ``SynthConfig.lidar`` names a preset that replaces the rig's LiDAR: the
+  whole recording, its sidecar's rig included, is then that sensor's;
 - mavros pose and body velocity (100 Hz), IMU (200 Hz), motion-capture
   poses of the target or distractor (100 Hz), static TF at the start.
 
@@ -27,6 +31,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -34,13 +39,14 @@ import numpy as np
 from fusion_data.dataset.sidecar import BOX_CONVENTION, TRUTH_FORMAT, TRUTH_VERSION, truth_path
 from fusion_data.errors import InputError, StateError
 from fusion_data.files import check_out_dir, fs_error, os_error_cause
+from fusion_data.lidar_models import Lidar
 from fusion_data.preprocess.geometry import invert, rot_to_quat
 from fusion_data.rig import Rig, load_rig
 from fusion_data.staging import replace_path, staging_path
 from fusion_data.synth.camera import CameraSim
-from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
-from fusion_data.synth.encode import CUSTOM_POINT_ROS1, LIVOX_PC2_DTYPE, MessageEncoder
-from fusion_data.synth.lidar import Mid40
+from fusion_data.synth.config import FORMAT_SUFFIX, LidarMessage, SynthConfig
+from fusion_data.synth.encode import CUSTOM_POINT_ROS1, LIVOX_PC2_DTYPE, VELODYNE_PC2_DTYPE, MessageEncoder
+from fusion_data.synth.lidar import ScanPoints, sim_lidar
 from fusion_data.synth.scene import Scene
 from fusion_data.synth.truth import CLASSES, TruthRecorder
 from fusion_data.synth.world import build_world
@@ -113,7 +119,7 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
         out: recording path (``.bag`` / ``.mcap`` file, or a ROS2 bag directory).
         overwrite: replace an existing recording at ``out``.
         progress: show a progress bar.
-        rig: the rig (loaded from ``cfg.rig`` when not given).
+        rig: the rig (loaded from ``cfg.rig`` when not given); ``cfg.lidar`` replaces its LiDAR.
 
     Raises:
         StateError: ``out`` or its sidecar exists and ``overwrite`` is false, or ``out``'s folder is a file
@@ -123,6 +129,8 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
     """
     wall0 = time.perf_counter()
     rig = rig or load_rig(cfg.rig)
+    if cfg.lidar is not None:
+        rig = rig.model_copy(update={"lidar": Lidar.model_validate(cfg.lidar)})
     out = Path(out)
     truth_file = truth_path(out)
     _check_target(out, truth_file, overwrite)
@@ -150,6 +158,19 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
     return summary
 
 
+def _velodyne_cloud(pts: ScanPoints, sl: slice, offsets_ns: np.ndarray) -> np.ndarray:
+    """One scan as velodyne_pointcloud publishes it: the beams with a return, their intensity, ring and
+    time (s after the header stamp)."""
+    returned = np.flatnonzero(np.any(pts.xyz[sl] != 0, axis=1))
+    xyz = pts.xyz[sl][returned]
+    cloud = np.zeros(len(returned), VELODYNE_PC2_DTYPE)
+    cloud["x"], cloud["y"], cloud["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    cloud["intensity"] = pts.reflectivity[sl][returned]
+    cloud["ring"] = pts.line[sl][returned]
+    cloud["time"] = offsets_ns[returned] * 1e-9
+    return cloud
+
+
 def _check_target(out: Path, truth_file: Path, overwrite: bool) -> None:
     """Refuse an existing recording or sidecar (naming the one that exists), or a folder that cannot take it."""
     check_out_dir(out.parent, "recording's folder")
@@ -174,13 +195,15 @@ class _Recorder:
         self.T_body_lidar = rig.extrinsics.T_body_lidar.matrix()
         self.T_lidar_cam = invert(rig.extrinsics.T_cam_lidar.matrix())
         self.camera = CameraSim(rig.camera, scene, self.T_body_lidar @ self.T_lidar_cam, r_noise)
-        self.lidar = Mid40(scene, self.world.detector, self.T_body_lidar, rig.lidar.fov_deg or 0.0,
-                           rig.lidar.points_per_second, r_lidar)
+        self.lidar = sim_lidar(scene, self.world.detector, self.T_body_lidar, rig.lidar, r_lidar)
+        # CustomMsg is Livox-only: a spinning LiDAR publishes PointCloud2 the Velodyne way whatever lidar_msg says
+        self.lidar_msg: LidarMessage | Literal["velodyne"] = \
+            "velodyne" if rig.lidar.kind == "spinning" else cfg.lidar_msg
         self.enc = MessageEncoder(profile_of(cfg.format))
         self.writer = open_writer(cfg.format, path, cfg.compression)
         self.heap: list[tuple[int, int, object, bytes]] = []
         self.order = 0
-        self.points_per_scan = round(rig.lidar.points_per_second / rig.lidar.scan_rate_hz)
+        self.points_per_scan = self.lidar.points_per_scan
         # which UAV each shape belongs to (-1: the world), to count LiDAR returns per UAV
         self.body_names = list(self.world.bodies)
         self.body_of_shape = np.full(len(scene.owner), -1)
@@ -207,7 +230,7 @@ class _Recorder:
         raw = cfg.image == "raw"
         cam_topic = tp.camera if raw else tp.camera.rstrip("/") + "/compressed"
         cam_type = "sensor_msgs/msg/Image" if raw else "sensor_msgs/msg/CompressedImage"
-        lidar_type = self.enc.livox_type if cfg.lidar_msg == "custom" else "sensor_msgs/msg/PointCloud2"
+        lidar_type = self.enc.livox_type if self.lidar_msg == "custom" else "sensor_msgs/msg/PointCloud2"
         scan_period = 1.0 / rig.lidar.scan_rate_hz
         pose_times = _stamps(r_time, cfg.rates.pose_hz, dur, 0.0, 2e-4)
         self.topics = {"camera": cam_topic, "lidar": tp.lidar, "pose": tp.pose, "/tf_static": "/tf_static"}
@@ -276,25 +299,30 @@ class _Recorder:
         for j, i in enumerate(idx):
             sl = slice(j * n, (j + 1) * n)
             ts = self.stamp(s.times[i])
-            offsets = pts.offset_ns[sl] - pts.offset_ns[sl][0]
-            if self.cfg.lidar_msg == "custom":
-                arr = np.zeros(n, CUSTOM_POINT_ROS1)
-                arr["offset_time"] = offsets
-                arr["reflectivity"] = pts.reflectivity[sl]
-            else:
-                arr = np.zeros(n, LIVOX_PC2_DTYPE)
-                arr["intensity"] = pts.reflectivity[sl]
-                arr["timestamp"] = ts + offsets.astype(np.float64)
-            arr["x"], arr["y"], arr["z"] = pts.xyz[sl, 0], pts.xyz[sl, 1], pts.xyz[sl, 2]
-            arr["tag"], arr["line"] = pts.tag[sl], pts.line[sl]
-            if self.cfg.lidar_msg == "custom":
-                data = self.enc.livox_custom(ts, fid, s.count, ts, arr)
-            else:
-                data = self.enc.pointcloud2(ts, fid, s.count, arr)
-            self.push(ts + int(s.lat[i] * NS), s.handle, data)
+            self.push(ts + int(s.lat[i] * NS), s.handle, self._scan_message(pts, sl, ts, fid, s.count))
             s.count += 1
             body = self.body_of_shape[pts.shape[sl][pts.shape[sl] >= 0]]
             self.recent_hits.append((float(s.times[i]), np.bincount(body[body >= 0], minlength=len(self.body_names))))
+
+    def _scan_message(self, pts: ScanPoints, sl: slice, ts: int, fid: str, seq: int) -> bytes:
+        """The message of the scan ``pts[sl]`` stamped ``ts`` (its first point's time), in the sensor's format."""
+        offsets = pts.offset_ns[sl] - pts.offset_ns[sl][0]
+        if self.lidar_msg == "velodyne":
+            return self.enc.pointcloud2(ts, fid, seq, _velodyne_cloud(pts, sl, offsets))
+        n = len(offsets)
+        if self.lidar_msg == "custom":
+            arr = np.zeros(n, CUSTOM_POINT_ROS1)
+            arr["offset_time"] = offsets
+            arr["reflectivity"] = pts.reflectivity[sl]
+        else:
+            arr = np.zeros(n, LIVOX_PC2_DTYPE)
+            arr["intensity"] = pts.reflectivity[sl]
+            arr["timestamp"] = ts + offsets.astype(np.float64)
+        arr["x"], arr["y"], arr["z"] = pts.xyz[sl, 0], pts.xyz[sl, 1], pts.xyz[sl, 2]
+        arr["tag"], arr["line"] = pts.tag[sl], pts.line[sl]
+        if self.lidar_msg == "custom":
+            return self.enc.livox_custom(ts, fid, seq, ts, arr)
+        return self.enc.pointcloud2(ts, fid, seq, arr)
 
     def _poses(self, key: str, motion: object, t_end: float, frame_id: str) -> tuple[np.ndarray, np.ndarray]:
         """PoseStamped messages of ``motion`` for stream ``key``; returns (times, indices) taken."""
