@@ -141,7 +141,11 @@ def synth(
                                       help="bag: ROS1; mcap / db3: ROS2 bag folder (mcap or sqlite3 storage); "
                                       "mcap-ros1: bare MCAP file with the ros1 profile.", show_default="bag"),
     lidar_msg: LidarMessage | None = typer.Option(
-        None, "--lidar-msg", help="Livox CustomMsg or PointCloud2 (PointXYZRTLT).", show_default="custom"),
+        None, "--lidar-msg", help="Livox CustomMsg or PointCloud2 (PointXYZRTLT); a spinning LiDAR always writes "
+        "Velodyne-style PointCloud2.", show_default="custom"),
+    lidar: str | None = typer.Option(None, "--lidar", help="LiDAR preset replacing the rig's: livox-avia, "
+                                     "velodyne-vlp32c, ouster-os1-64, ... (fusion_data.lidar_models).",
+                                     show_default="the rig's"),
     image: ImageEncoding | None = typer.Option(None, "--image",
                                         help="Image bgra8 or CompressedImage jpeg.", show_default="raw"),
     seed: int | None = typer.Option(None, "--seed", help="World, flight and noise seed.", show_default="0"),
@@ -160,7 +164,7 @@ def synth(
 
     cfg = overlay_config(SynthConfig, config, {
         "scenario": scenario, "flight": flight, "duration_s": duration, "format": fmt, "lidar_msg": lidar_msg,
-        "image": image, "seed": seed, "rig": rig, "world.layout": layout})
+        "lidar": lidar, "image": image, "seed": seed, "rig": rig, "world.layout": layout})
     if show_config:
         typer.echo(dump_yaml(cfg), nl=False)
         return
@@ -185,11 +189,20 @@ def build_dataset(
     subset: Subset | None = typer.Option(None, "--subset", help="Subset of the recordings given here."),
     split: Literal["train", "val", "test"] | None = typer.Option(None, "--split",
                                                                     help="Split of the recordings given here."),
-    k: int | None = typer.Option(None, "--k", help="Scans accumulated per frame.", show_default="40"),
+    accumulate_ms: float | None = typer.Option(
+        None, "--accumulate-ms", help="LiDAR time accumulated per frame: scans = ms x the rig's scan rate.",
+        show_default="400"),
+    k: int | None = typer.Option(None, "--k", help="Scans accumulated per frame (instead of --accumulate-ms).",
+                                 show_default="from --accumulate-ms"),
     method: Method | None = typer.Option(
         None, "--method", help="Up-sampling method.", show_default="discretized"),
     gamma: float | None = typer.Option(None, "--gamma", help="Discretisation (pixels).", show_default="0.1"),
     kernel: int | None = typer.Option(None, "--kernel", help="Up-sampling window l.", show_default="5"),
+    camera_fit: Literal["resize", "crop"] | None = typer.Option(
+        None, "--camera-fit", help="Frames of a recording's own rig (manifest 'rig') to the dataset's size: resize, "
+        "or crop the centre.", show_default="resize"),
+    classes: str | None = typer.Option(None, "--classes", help="Class names in the order of the class ids, "
+                                       "comma separated.", show_default="target"),
     labels: Path | None = typer.Option(None, "--labels", help="YOLO files named by sample id, or a COCO JSON."),
     auto_label: str | None = typer.Option(None, "--auto-label", help="Label from this target-pose topic."),
     truth: bool = typer.Option(False, "--truth", help="Labels from the synthetic sidecars (the default when all "
@@ -211,7 +224,8 @@ def build_dataset(
     from fusion_data.rig import load_rig
 
     cfg = overlay_config(BuildConfig, config, {
-        "k": k, "method": method, "gamma": gamma, "kernel": kernel,
+        "k": k, "accumulate_ms": accumulate_ms, "method": method, "gamma": gamma, "kernel": kernel,
+        "classes": list(_names(classes)) if classes is not None else None, "camera_fit": camera_fit,
         "splits.by": "frame" if split_by_frame else None, **label_options(labels, auto_label, truth, no_labels)})
     if show_config:
         typer.echo(dump_yaml(cfg), nl=False)

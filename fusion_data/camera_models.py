@@ -143,6 +143,29 @@ def from_camera_info(distortion_model: str, D: Sequence[float] | np.ndarray, K: 
                      "(known: plumb_bob, rational_polynomial, equidistant)")
 
 
+def refit_params(model: CameraModelName, params: Params, sx: float, sy: float, x0: float = 0.0,
+                 y0: float = 0.0) -> tuple[CameraModelName, list[float]]:
+    """The model and params of the image resized by (sx, sy), then cropped at (x0, y0) of the resized image.
+
+    In OpenCV's pixel convention a resize maps u to (u + 0.5) sx - 0.5 (what
+    cv2.resize does to pixel centres), so fx becomes fx sx and cx becomes
+    (cx + 0.5) sx - 0.5 - x0; the distortion acts on normalised coordinates and
+    keeps its coefficients. A one-focal model resized unequally becomes the
+    two-focal model with the same distortion (SIMPLE_PINHOLE -> PINHOLE,
+    SIMPLE_RADIAL and RADIAL -> OPENCV), so the result is exact either way.
+    """
+    fx, fy, cx, cy = pinhole(model, params)
+    rest = [float(v) for v in params[3:]] if model in _ONE_FOCAL else [float(v) for v in params[4:]]
+    new = [fx * sx, fy * sy, (cx + 0.5) * sx - 0.5 - x0, (cy + 0.5) * sy - 0.5 - y0]
+    if model not in _ONE_FOCAL:
+        return model, new + rest
+    if sx == sy:
+        return model, [new[0], *new[2:], *rest]
+    if model == "SIMPLE_PINHOLE":
+        return "PINHOLE", new
+    return "OPENCV", new + [*rest, 0.0, 0.0, 0.0][:4]  # k1 (, k2), then p1 = p2 = 0
+
+
 def _plumb_bob(D: np.ndarray, f: list[float], source: str) -> tuple[CameraModelName, list[float]]:
     """PINHOLE, OPENCV or FULL_OPENCV (k3 only) for plumb_bob coefficients."""
     if len(D) not in (0, 4, 5, 8):

@@ -21,12 +21,14 @@ its field of view; the synthetic world also scans with it.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from fusion_data.config import StrictModel
+
+if TYPE_CHECKING:  # numpy only where a direction is tested: the command line imports this schema to start
+    import numpy as np
 
 LidarKind = Literal["circular", "rectangular", "non-repetitive-360", "spinning"]
 #: The angle fields each kind needs (any other angle field is refused for it).
@@ -134,6 +136,8 @@ class Lidar(StrictModel):
 
     def in_view(self, directions: np.ndarray) -> np.ndarray:
         """Whether each direction (N, 3) in the LiDAR frame lies in the field of view (N,) bool."""
+        import numpy as np
+
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         x, y, z = d[:, 0], d[:, 1], d[:, 2]
         if self.kind == "circular":

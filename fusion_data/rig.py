@@ -1,7 +1,7 @@
 """The rig config: which topics carry which sensor, and how the sensors sit on the drone.
 
 A rig YAML (``configs/rig/*.yaml``) names the topics by role, the camera model
-(COLMAP model name and parameters), the LiDAR, the extrinsics ``T_cam_lidar``
+(COLMAP's model names and parameter order, OpenCV's pixel convention), the LiDAR, the extrinsics ``T_cam_lidar``
 and ``T_body_lidar`` (``T_a_b`` maps points from frame b into frame a) and
 per-sensor time offsets. ``load_rig("bit-mid40-zed2")`` loads the preset of
 the paper's drone.
@@ -10,7 +10,6 @@ the paper's drone.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from pydantic import Field, field_validator, model_validator
@@ -25,6 +24,7 @@ from fusion_data.camera_models import (
 )
 from fusion_data.config import StrictModel, load_model, resolve_preset
 from fusion_data.errors import ConfigError
+from fusion_data.ingest.decode import IMAGE_ENCODINGS
 from fusion_data.lidar_models import Lidar
 
 #: How far a configured rotation may be from orthonormal before it is taken for a typo.
@@ -37,7 +37,8 @@ class Topics(StrictModel):
     camera: str = Field(description="sensor_msgs/Image or CompressedImage of the camera")
     camera_info: str | None = Field(None, description="sensor_msgs/CameraInfo of the camera")
     lidar: str = Field(description="livox_ros_driver(2)/CustomMsg or sensor_msgs/PointCloud2")
-    pose: str = Field(description="pose of the body in the world: PoseStamped, Odometry, TF ...")
+    pose: str | None = Field(None, description="pose of the body in the world: PoseStamped, Odometry, TF ...; null for "
+                             "a rig that stands still (scans accumulated without motion compensation)")
     velocity: str | None = Field(None, description="geometry_msgs/TwistStamped in the body frame")
     imu: str | None = Field(None, description="sensor_msgs/Imu")
     target_pose: str | None = Field(None, description="ground-truth pose of the target (motion capture)")
@@ -54,7 +55,8 @@ class Frames(StrictModel):
 
 
 class Camera(StrictModel):
-    """Camera model in COLMAP terms (pixel centre of the top-left pixel at (0, 0)); see
+    """Camera model by COLMAP's model names and parameter order, in OpenCV's pixel convention (the centre of
+    the top-left pixel at (0, 0), so cx, cy are COLMAP's minus half a pixel); see
     :mod:`fusion_data.camera_models` for the models and their parameters."""
 
     model: CameraModelName = "PINHOLE"
@@ -62,7 +64,14 @@ class Camera(StrictModel):
     height: int = Field(gt=0)
     params: list[float]
     rate_hz: float = Field(10.0, gt=0)
-    encoding: Literal["bgra8", "bgr8", "rgb8", "rgba8", "mono8"] = "bgra8"
+    encoding: str = Field("bgra8", description="sensor_msgs/Image encoding (compressed images say their own)")
+
+    @field_validator("encoding")
+    @classmethod
+    def _known_encoding(cls, v: str) -> str:
+        if v not in IMAGE_ENCODINGS:
+            raise ValueError(f"unknown image encoding {v!r}; the decoder reads {', '.join(IMAGE_ENCODINGS)}")
+        return v
 
     @model_validator(mode="after")
     def _check_params(self) -> Camera:

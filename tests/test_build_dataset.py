@@ -19,6 +19,7 @@ from rosbags.rosbag1 import Reader as Ros1Reader
 from rosbags.rosbag1 import Writer as Ros1Writer
 
 from fusion_data.config import dump_yaml
+from fusion_data.dataset.advice import EmptyBuild
 from fusion_data.dataset.build import build_dataset
 from fusion_data.dataset.config import BuildConfig, LabelConfig, SplitConfig
 from fusion_data.dataset.manifest import Entry
@@ -145,6 +146,7 @@ def test_labels_from_a_folder_and_their_problems(recording, tmp_path):
     with pytest.raises(InputError) as err:
         _build([rec], tmp_path / "dir2", cfg=cfg)
     assert "class id 3" in str(err.value) and "leaves the image" in str(err.value)
+    assert "--classes" in str(err.value)  # where the classes are set
     assert not (tmp_path / "dir2").exists()
     # a missing file shows only as the build reaches its sample: the others are written, that one left for --resume
     (labels / f"{bad}.txt").write_text(good)
@@ -368,6 +370,7 @@ def test_truncated_bag_builds_what_is_before_the_damage(recording, tmp_path):
 _PEAK_RSS = """
 import resource, sys
 from pathlib import Path
+from fusion_data.dataset.advice import EmptyBuild
 from fusion_data.dataset.build import build_dataset
 from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.manifest import Entry
@@ -419,9 +422,11 @@ def test_wrong_image_size_is_reported(recording, tmp_path):
     from fusion_data.rig import Rig
 
     rig = validate(Rig, doc, "test rig")
-    s = build_dataset([Entry([recording(format="bag").path], "GL", "train")], rig, FAST, tmp_path / "ds")
-    assert s.samples == 0 and s.skipped["image_size"] >= 10
-    assert "672x376" in s.jobs[0].examples["image_size"] and "640x376" in s.jobs[0].examples["image_size"]
+    with pytest.raises(EmptyBuild) as err:
+        build_dataset([Entry([recording(format="bag").path], "GL", "train")], rig, FAST, tmp_path / "ds")
+    message = str(err.value)
+    assert "no sample written" in message and "the image size differs from the rig's camera" in message
+    assert "672x376" in message and "640x376" in message and "fusion rig init" in message
 
 
 def test_manifest_naming_a_missing_file(tmp_path):

@@ -21,7 +21,8 @@ def _write(path: Path, data: object) -> Path:
 def test_synth_config_round_trip(tmp_path):
     cfg = SynthConfig(
         scenario="GL-D", flight="circle", duration_s=2.5, seed=2**32 - 1, format="mcap-ros1",
-        lidar_msg="pointcloud2", image="jpeg", jpeg_quality=75, compression="lz4", rig="some/where/rig.yaml",
+        lidar_msg="pointcloud2", lidar="velodyne-vlp32c", image="jpeg", jpeg_quality=75, compression="lz4",
+        rig="some/where/rig.yaml",
         start_time_ns=1_600_000_000_123_456_789,
         world=WorldOptions(layout="forest", look_away_fraction=0.3),
         rates=Rates(pose_hz=50.0, imu_hz=400.0, mocap_hz=120.0),

@@ -25,7 +25,9 @@ import warnings
 from collections.abc import Callable
 from pathlib import Path
 
+from fusion_data.dataset.advice import EmptyBuild, check_yield
 from fusion_data.dataset.brightness import brightness_stats, suggest_subset
+from fusion_data.dataset.camera_fit import fit_camera
 from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.finish import BuildSummary, finish, read_summary
 from fusion_data.dataset.format import safe_name
@@ -33,7 +35,7 @@ from fusion_data.dataset.jobs import Job, JobResult, plan_jobs
 from fusion_data.dataset.label_sources import read_imported_labels
 from fusion_data.dataset.lock import BuildLock
 from fusion_data.dataset.manifest import Entry, assign_splits
-from fusion_data.dataset.output import Plan, decide, fingerprint, prepare
+from fusion_data.dataset.output import Plan, decide, discard, fingerprint, prepare
 from fusion_data.dataset.parts import done_path, done_rows, part_path
 from fusion_data.dataset.pool import run_jobs
 from fusion_data.dataset.runner import run_job
@@ -58,6 +60,8 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
         InputError: an untagged recording (with a suggested subset), a missing
             or wrong topic, missing sidecars or label files, a file that
             cannot be written (named with the cause; the build resumes).
+        EmptyBuild: every frame was skipped (the main reason and its fix; the
+            folder is left empty). More than half skipped only warns.
         StateError: ``out`` is a file, holds something else (see ``resume`` /
             ``overwrite``), or another build is writing it.
         Interrupted: Ctrl-C or SIGTERM (says how many samples are kept).
@@ -77,6 +81,11 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
         jobs = plan_jobs(entries, workers)
         try:
             results = _run(jobs, rig, cfg, out, plan is Plan.RESUME, workers, progress, say)
+            try:
+                check_yield(results, entries, rig, cfg)
+            except EmptyBuild:
+                discard(out)  # nothing to keep: the same folder takes the next try without --overwrite
+                raise
             return finish(out, entries, jobs, results, rig, cfg, digest, time.perf_counter() - t0)
         except KeyboardInterrupt as err:
             kept = sum(len(done_rows(part_path(out, job.key))) for job in jobs)
@@ -87,7 +96,8 @@ def build_dataset(entries: list[Entry], rig: Rig, cfg: BuildConfig, out: Path, *
 def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfig:
     """Check everything a build reads, before anything is written; names entries, assigns splits.
 
-    Returns the config with ``labels.source: auto`` resolved.
+    Returns the config with ``labels.source: auto`` and the scans per frame (``k``, from ``accumulate_ms`` at
+    the rig's scan rate unless given) resolved.
 
     Raises:
         InputError: see :func:`build_dataset`.
@@ -96,7 +106,7 @@ def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfi
         raise InputError("no recordings given")
     _name(entries)
     _check_tagged(entries, rig)
-    cfg = _resolve_labels(entries, cfg)
+    cfg = _resolve_scans(entries, rig, _resolve_labels(entries, cfg))
     if cfg.labels.source == "dir":
         read_imported_labels(Path(cfg.labels.path or ""), rig.camera.width, rig.camera.height, cfg.classes)
     if cfg.splits.by == "recording":
@@ -108,9 +118,24 @@ def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfi
         for e in entries:
             e.split = None
     for e in entries:  # every recording opens and has its topics before anything is written
+        if e.rig is not None:
+            fit_camera(e.rig.camera, rig.camera.width, rig.camera.height, cfg.camera_fit, f"{e.paths[0]}")
         with Recording(e.paths, name=e.name) as rec:
-            job_topics(rec, rig, cfg)
+            job_topics(rec, e.rig or rig, cfg)
     return cfg
+
+
+def _resolve_scans(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfig:
+    """The config with its ``k`` when every recording's LiDAR gives the same (else each job takes its own from
+    ``accumulate_ms``); a warning for each rig without a pose topic."""
+    rigs = {id(r): r for r in (e.rig or rig for e in entries)}.values()
+    for r in rigs:
+        if r.topics.pose is None:
+            warnings.warn(f"the rig {r.name!r} has no pose topic: the {cfg.scans(r.lidar)} scan(s) of each frame "
+                          "are accumulated without motion compensation (identity poses), right only for a rig "
+                          "that stands still", stacklevel=4)
+    ks = {cfg.scans(r.lidar) for r in rigs}
+    return cfg.model_copy(update={"k": ks.pop()}) if len(ks) == 1 else cfg
 
 
 def _name(entries: list[Entry]) -> None:
@@ -136,7 +161,7 @@ def _check_tagged(entries: list[Entry], rig: Rig) -> None:
         return
     lines = []
     for e in untagged:
-        stats = brightness_stats([str(p) for p in e.paths], rig)
+        stats = brightness_stats([str(p) for p in e.paths], e.rig or rig)
         lines.append(f"{e.paths[0]}: mean grey {stats['mean']:.1f} (10-90 %: {stats['p10']:.0f}-"
                      f"{stats['p90']:.0f}) over {stats['frames']} frames, suggested subset {suggest_subset(stats)}")
     raise InputError(f"{len(untagged)} recording(s) have no subset (GL, LL, CD, GL-D); tag them in a manifest or "

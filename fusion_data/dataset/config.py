@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from fusion_data.config import StrictModel
+from fusion_data.lidar_models import Lidar
 from fusion_data.upsampling import Method
 
 
@@ -92,7 +93,10 @@ class SplitConfig(StrictModel):
 class BuildConfig(StrictModel):
     """Everything a build does, recorded in dataset.yaml."""
 
-    k: int = Field(40, ge=1, description="LiDAR scans accumulated per frame")
+    accumulate_ms: float = Field(400.0, gt=0, allow_inf_nan=False,
+                                 description="LiDAR time accumulated per frame: scans = ms x the rig's scan rate "
+                                 "(the paper's 400 ms: 40 scans at 100 Hz)")
+    k: int | None = Field(None, ge=1, description="LiDAR scans accumulated per frame (overrides accumulate_ms)")
     method: Method = "discretized"
     gamma: float = Field(0.1, gt=0, description="discretisation step in pixels: 1/n for a whole n")
     kernel: int = Field(5, ge=1, description="up-sampling window in pixels: odd")
@@ -106,9 +110,15 @@ class BuildConfig(StrictModel):
     sync_window_ms: float = Field(500.0, gt=0, allow_inf_nan=False,
                                   description="how long a frame waits for late scans and poses")
     frame_stride: int = Field(1, ge=1, description="keep every n-th camera frame")
+    camera_fit: Literal["resize", "crop"] = Field("resize", description="how frames of a recording's own rig "
+                                                  "become the dataset's image size: resize, or crop the centre")
     classes: list[str] = Field(default_factory=lambda: ["target"])
     labels: LabelConfig = Field(default_factory=LabelConfig)
     splits: SplitConfig = Field(default_factory=SplitConfig)
+
+    def scans(self, lidar: Lidar) -> int:
+        """Scans accumulated per frame: ``k`` when given, else ``accumulate_ms`` at the LiDAR's scan rate."""
+        return self.k if self.k is not None else lidar.scans_in(self.accumulate_ms)
 
     @field_validator("kernel")
     @classmethod

@@ -85,8 +85,9 @@ def recordings_meta(entries: list[Entry], rows: list[SampleRow]) -> list[dict]:
             for f in sorted(q for q in Path(p).rglob("*") if q.is_file()) if Path(p).is_dir() else [Path(p)]:
                 digest, size = _sha256(f)
                 files.append({"path": str(f.resolve()), "sha256": digest, "bytes": size})
+        own = {"rig": e.rig.model_dump(mode="json")} if e.rig is not None else {}
         recordings.append({"name": e.name, "subset": e.subset, "split": e.split or "by frame", "notes": e.notes,
-                           "files": files, "samples": per_recording[e.name]})
+                           "files": files, "samples": per_recording[e.name], **own})
     return recordings
 
 

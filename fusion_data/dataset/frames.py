@@ -2,9 +2,11 @@
 
 Frames are checked in a fixed order (the first failing check names the skip):
 the image decodes and belongs to the job's chunk, its stamp is new, the frame
-stride keeps it, it is not built already (``--resume``), it has the rig's
-size, k scans and the detector's pose are there, and the label source has its
-boxes. Every check that fails counts under its reason in the job's result.
+stride keeps it, it is not built already (``--resume``), it has the size of
+the recording's rig (then it is fitted to the dataset's size), k scans and
+the detector's pose are there (a rig without a pose topic stands still:
+identity poses), and the label source has its boxes. Every check that fails
+counts under its reason in the job's result.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import hashlib
 import cv2
 import numpy as np
 
+from fusion_data.dataset.camera_fit import CameraFit
 from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.format import SPLITS, SampleRow, sample_id
 from fusion_data.dataset.jobs import Job, JobResult
@@ -28,9 +31,9 @@ from fusion_data.ingest.decode import image_to_bgr
 from fusion_data.ingest.recording import RawMessage, Recording
 from fusion_data.preprocess.camera import CameraModel
 from fusion_data.preprocess.pipeline import FramePreprocessor
-from fusion_data.preprocess.trajectory import PoseLookupError
+from fusion_data.preprocess.trajectory import FixedPose, PoseLookupError
 from fusion_data.preprocess.upsample import UpsampleParams
-from fusion_data.rig import Rig
+from fusion_data.rig import Camera, Rig
 
 
 def frame_split(sid: str, ratios: list[float], seed: int) -> str:
@@ -40,21 +43,23 @@ def frame_split(sid: str, ratios: list[float], seed: int) -> str:
     return SPLITS[int(np.searchsorted(edges, h, side="right"))] if h < edges[-1] else SPLITS[-1]
 
 
-def preprocessor(rig: Rig, cfg: BuildConfig) -> FramePreprocessor:
-    """Accumulation, projection and up-sampling as the config and rig say."""
-    camera = CameraModel.from_rig(rig.camera)
+def preprocessor(rig: Rig, cfg: BuildConfig, camera_config: Camera | None = None) -> FramePreprocessor:
+    """Accumulation, projection and up-sampling as the config and rig say (through ``camera_config`` instead
+    of the rig's camera when the frames are fitted to another size)."""
+    camera = CameraModel.from_rig(camera_config or rig.camera)
     params = UpsampleParams(cfg.method, cfg.kernel, cfg.gamma, cfg.kd_cap, cfg.kr_mode, cfg.sign)
     return FramePreprocessor(camera, rig.extrinsics.T_cam_lidar.matrix(), rig.extrinsics.T_body_lidar.matrix(),
-                             cfg.k, params, cfg.deskew, cfg.pose_mode)
+                             cfg.scans(rig.lidar), params, cfg.deskew, cfg.pose_mode)
 
 
 class FrameBuilder:
     """Turns one job's camera messages into samples (or counted skips), in the order they come."""
 
     def __init__(self, job: Job, cfg: BuildConfig, rec: Recording, topics: JobTopics, labels: LabelSource,
-                 pre: FramePreprocessor, camera_offset_ns: int, done: set[str], result: JobResult) -> None:
+                 pre: FramePreprocessor, fit: CameraFit, camera_offset_ns: int, done: set[str],
+                 result: JobResult) -> None:
         self.job, self.cfg, self.rec, self.topics, self.labels = job, cfg, rec, topics, labels
-        self.pre, self.camera, self.camera_offset_ns = pre, pre.camera, camera_offset_ns
+        self.pre, self.camera, self.fit, self.camera_offset_ns = pre, pre.camera, fit, camera_offset_ns
         self.done, self.result = done, result
         self.seen: set[int] = set()
         self.kept = 0  # frames past the duplicate check, for the stride
@@ -100,14 +105,15 @@ class FrameBuilder:
 
     def _sample(self, sid: str, raw_stamp: int, t: int, bgr: np.ndarray,
                 sync: FrameSync[RawMessage]) -> Sample | Skip:
-        name, cam, k = self.job.name, self.camera, self.cfg.k
-        if bgr.shape[:2] != (cam.height, cam.width):
+        name, cam, k, source = self.job.name, self.camera, self.pre.k, self.fit.source
+        if bgr.shape[:2] != (source.height, source.width):
             return Skip("image_size", f"{name}: image {bgr.shape[1]}x{bgr.shape[0]}, rig camera "
-                        f"{cam.width}x{cam.height}")
+                        f"{source.width}x{source.height}")
         scans = sync.scans_before(t)
         if len(scans) < k:
             return Skip("few_scans", f"{name}: {len(scans)} scans before {t} ns, k = {k}")
-        track = sync.pose_track(f"{name} {self.topics.pose.topic}")
+        pose = self.topics.pose
+        track = FixedPose() if pose is None else sync.pose_track(f"{name} {pose.topic}")
         if track is None:
             return Skip("no_pose", f"{name}: no pose message before {t} ns")
         try:
@@ -124,4 +130,4 @@ class FrameBuilder:
         split = self.job.split or frame_split(sid, self.cfg.splits.ratios, self.cfg.splits.seed)
         row = SampleRow(sid, split, self.job.subset, name, t, xyz.projected, int(xyz.valid.sum()), len(boxes),
                         f"rgb/{sid}.png", f"xyz/{sid}.png", f"labels/{sid}.txt")
-        return Sample(bgr, xyz.xyz, xyz.valid, to_yolo_lines(boxes, cam.width, cam.height), row)
+        return Sample(self.fit.image(bgr), xyz.xyz, xyz.valid, to_yolo_lines(boxes, cam.width, cam.height), row)

@@ -17,6 +17,7 @@ from fusion_data.dataset.format import safe_name
 from fusion_data.dataset.manifest import Entry
 from fusion_data.dataset.skips import Skip
 from fusion_data.ingest.recording import Recording
+from fusion_data.rig import Rig
 
 
 @dataclass
@@ -32,6 +33,7 @@ class Job:
     stop_ns: int | None = None
     chunk: int = 0
     chunks: int = 1  # how many chunks the recording is cut into
+    rig: Rig | None = None  # the recording's own rig (None: the dataset's)
 
     @property
     def key(self) -> str:
@@ -87,11 +89,12 @@ def plan_jobs(entries: list[Entry], workers: int) -> list[Job]:
     for i, e in enumerate(entries):
         paths = [str(p) for p in e.paths]
         if chunks == 1:
-            jobs.append(Job(i, e.name, paths, e.subset or "", e.split))
+            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, rig=e.rig))
             continue
         with Recording(paths) as rec:
             t0, t1 = rec.span_ns
         edges = np.linspace(t0, t1 + 1, chunks + 1).astype(np.int64)
         for c in range(chunks):
-            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, int(edges[c]), int(edges[c + 1]), c, chunks))
+            jobs.append(Job(i, e.name, paths, e.subset or "", e.split, int(edges[c]), int(edges[c + 1]), c, chunks,
+                            e.rig))
     return jobs

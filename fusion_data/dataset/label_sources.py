@@ -20,6 +20,7 @@ from typing import Protocol
 import numpy as np
 
 from fusion_data.dataset.autolabel import project_target, target_points
+from fusion_data.dataset.camera_fit import CameraFit
 from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.labels import Box, read_coco, read_label_dir
 from fusion_data.dataset.sidecar import load_truth, truth_path
@@ -69,7 +70,7 @@ class TruthLabels:
     ``labels.min_box_px`` wide and high; a frame the sidecar lacks is skipped.
     """
 
-    def __init__(self, cfg: BuildConfig, recording: Path) -> None:
+    def __init__(self, cfg: BuildConfig, recording: Path, fit: CameraFit | None = None) -> None:
         self.problems: list[str] = []
         path = truth_path(recording)
         if not path.is_file():
@@ -80,6 +81,8 @@ class TruthLabels:
             boxes = []
             for obj in frame["objects"]:
                 b = obj.get("box")
+                if b is not None and fit is not None:  # the recording's pixels moved into the dataset's image
+                    b = fit.box((b[0], b[1], b[2], b[3]))
                 if obj["class"] in classes and b is not None and b[2] - b[0] >= floor and b[3] - b[1] >= floor:
                     boxes.append(Box(classes.index(obj["class"]), *(float(v) for v in b)))
             self.truth[int(frame["stamp_ns"])] = boxes
@@ -155,11 +158,13 @@ class PoseLabels:
         return [box] if box is not None else []
 
 
-def label_source(cfg: BuildConfig, recording: Path, camera: CameraModel, rig: Rig) -> LabelSource:
-    """The configured source for one recording (``auto`` is resolved before the build starts)."""
+def label_source(cfg: BuildConfig, recording: Path, camera: CameraModel, rig: Rig,
+                 fit: CameraFit | None = None) -> LabelSource:
+    """The configured source for one recording (``auto`` is resolved before the build starts); ``camera`` is
+    the dataset's image, ``fit`` how the recording's frames became it (sidecar boxes follow it)."""
     source = cfg.labels.source
     if source == "truth":
-        return TruthLabels(cfg, recording)
+        return TruthLabels(cfg, recording, None if fit is None or fit.identity else fit)
     if source == "dir":
         return ImportedLabels(cfg, camera)
     if source == "topic":

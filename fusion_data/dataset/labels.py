@@ -83,6 +83,14 @@ def parse_yolo(text: str, width: int, height: int, n_classes: int, source: str) 
     return boxes, problems
 
 
+def _classes_hint(problems: list[str]) -> str:
+    """Where the dataset's classes are set, when a problem is a class outside them."""
+    if any("class id" in p or "dataset classes" in p for p in problems):
+        return ("; the dataset's classes are set with --classes NAME,NAME (or `classes:` in the build config), "
+                "in the order of the class ids")
+    return ""
+
+
 def read_label_dir(folder: Path, ids: list[str], width: int, height: int, n_classes: int) -> dict[str, list[Box]]:
     """YOLO files ``<id>.txt`` of a labelling tool for the given sample ids.
 
@@ -110,7 +118,7 @@ def read_label_dir(folder: Path, ids: list[str], width: int, height: int, n_clas
         out[sid] = boxes
     if problems:
         raise InputError(f"{folder}: {len(problems)} label problem(s): " + "; ".join(problems[:20])
-                         + ("; ..." if len(problems) > 20 else ""))
+                         + ("; ..." if len(problems) > 20 else "") + _classes_hint(problems))
     return out
 
 
@@ -180,7 +188,7 @@ def _coco_boxes(path: Path, doc: dict, ids: list[str] | None, width: int, height
         out[sid].append(Box(cat[ann["category_id"]], x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5))
     if problems:
         raise InputError(f"{path}: {len(problems)} label problem(s): " + "; ".join(problems[:20])
-                         + ("; ..." if len(problems) > 20 else ""))
+                         + ("; ..." if len(problems) > 20 else "") + _classes_hint(problems))
     return out
 
 

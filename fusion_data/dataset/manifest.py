@@ -3,7 +3,9 @@
 A manifest is YAML (a list of entries, or ``recordings:`` holding one) or CSV
 with a header; each entry has ``path`` (a file, a ROS2 bag folder, or several
 files joined with ``;`` / a YAML list: one recording), ``subset``, and
-optionally ``split`` and ``notes``. Relative paths are relative to the
+optionally ``split``, ``notes``, ``name`` and ``rig`` (the recording's own
+rig, a preset name or YAML, when its sensors are not the dataset's: its frames
+are fitted to the dataset's image size). Relative paths are relative to the
 manifest. Splits are by recording unless asked otherwise: the frames of one
 recording never land in two splits, because neighbouring frames of one flight
 are near copies and would leak the test set into training.
@@ -21,6 +23,7 @@ import yaml
 from fusion_data.dataset.format import SPLITS
 from fusion_data.errors import ConfigError, InputError
 from fusion_data.files import fs_error
+from fusion_data.rig import Rig, load_rig
 from fusion_data.subsets import SUBSETS
 
 
@@ -33,6 +36,7 @@ class Entry:
     split: str | None = None
     notes: str = ""
     name: str = field(default="")
+    rig: Rig | None = None  # the recording's own rig (None: the dataset's)
 
 
 def _entry(raw: object, base: Path, source: str, index: int) -> Entry:
@@ -42,9 +46,10 @@ def _entry(raw: object, base: Path, source: str, index: int) -> Entry:
     if None in raw:  # csv.DictReader puts the fields past the header under None
         raise ConfigError(f"{where}: more fields than the header ({', '.join(k for k in raw if k)}); quote values "
                           "that hold commas")
-    unknown = set(raw) - {"path", "paths", "subset", "split", "notes", "name"}
+    unknown = set(raw) - {"path", "paths", "subset", "split", "notes", "name", "rig"}
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (path, subset, split, notes, name)")
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (path, subset, split, notes, name, "
+                          "rig)")
     value = raw.get("path", raw.get("paths"))
     if value is None:
         raise ConfigError(f"{where}: no 'path'")
@@ -62,7 +67,20 @@ def _entry(raw: object, base: Path, source: str, index: int) -> Entry:
     split = raw.get("split") or None
     if split is not None and split not in SPLITS:
         raise ConfigError(f"{where}: split {split!r} is not one of {', '.join(SPLITS)}")
-    return Entry(paths, subset, split, str(raw.get("notes") or ""), str(raw.get("name") or ""))
+    return Entry(paths, subset, split, str(raw.get("notes") or ""), str(raw.get("name") or ""),
+                 _rig(raw.get("rig"), base, where))
+
+
+def _rig(value: object, base: Path, where: str) -> Rig | None:
+    """An entry's own rig: a YAML path (relative to the manifest) or a preset name."""
+    if value is None or value == "":
+        return None
+    text = str(value).strip()
+    path = Path(text) if Path(text).is_absolute() else base / text
+    try:
+        return load_rig(path if path.is_file() else text)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: rig: {err}") from err
 
 
 def read_manifest(path: Path) -> list[Entry]:

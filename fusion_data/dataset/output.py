@@ -47,7 +47,7 @@ def fingerprint(cfg: BuildConfig, rig: Rig, entries: list[Entry]) -> str:
     """A hash of everything the dataset depends on: config, rig, and each recording's name, files, subset, split."""
     doc = {"config": cfg.model_dump(mode="json"), "rig": rig.model_dump(mode="json"),
            "recordings": [{"name": e.name, "paths": [str(Path(p).resolve()) for p in e.paths], "subset": e.subset,
-                           "split": e.split}
+                           "split": e.split, **({"rig": e.rig.model_dump(mode="json")} if e.rig else {})}
                           for e in entries]}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
@@ -123,6 +123,18 @@ def prepare(out: Path, plan: Plan, fingerprint: str) -> None:
         atomic_write(_state_path(out), json.dumps({"fingerprint": fingerprint}))
     except OSError as err:
         raise fs_error(out, err, "cannot prepare the dataset folder") from err
+
+
+def discard(out: Path) -> None:
+    """Remove the build in ``out`` (a build without samples: nothing to keep), leaving the folder empty.
+
+    Raises:
+        InputError: a file or folder cannot be removed (named with the cause).
+    """
+    try:
+        _clear(out)
+    except OSError as err:
+        raise fs_error(out, err, "cannot clear the dataset folder") from err
 
 
 def _clear(out: Path) -> None:

@@ -19,6 +19,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from fusion_data.dataset.camera_fit import fit_camera
 from fusion_data.dataset.config import BuildConfig
 from fusion_data.dataset.frames import FrameBuilder, preprocessor
 from fusion_data.dataset.jobs import Job, JobResult
@@ -40,7 +41,10 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
             position: int = 0) -> JobResult:
     """Build one job's samples into ``out`` (its part list records each finished sample).
 
-    ``progress`` shows a bar at line ``position`` (one line per parallel worker).
+    ``rig`` is the dataset's; a job with its own rig reads its recording with
+    that one, its frames fitted to the dataset's image size
+    (:mod:`~fusion_data.dataset.camera_fit`). ``progress`` shows a bar at line
+    ``position`` (one line per parallel worker).
 
     Raises:
         InputError: a topic is missing, the labels cannot be read, or a file
@@ -49,14 +53,16 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
     t_start = time.perf_counter()
     result = JobResult(job.key, job.name, job.chunk)
     done = {row.id for row in done_rows(part_path(out, job.key))}
+    source = job.rig or rig
+    fit = fit_camera(source.camera, rig.camera.width, rig.camera.height, cfg.camera_fit, job.name)
     with Recording(job.paths, name=job.name) as rec:
         result.damage = rec.damage
-        topics = job_topics(rec, rig, cfg)
-        pre = preprocessor(rig, cfg)
-        labels = label_source(cfg, Path(job.paths[0]), pre.camera, rig)
-        frames = FrameBuilder(job, cfg, rec, topics, labels, pre, rig.time_offsets.camera_ns, done, result)
+        topics = job_topics(rec, source, cfg)
+        pre = preprocessor(source, cfg, fit.camera)
+        labels = label_source(cfg, Path(job.paths[0]), pre.camera, source, fit)
+        frames = FrameBuilder(job, cfg, rec, topics, labels, pre, fit, source.time_offsets.camera_ns, done, result)
         with SampleWriter(out, part_path(out, job.key)) as writer, _bar(job, rec, topics, progress, position) as bar:
-            _JobStream(job, rig, cfg, rec, topics, frames, writer, bar).run()
+            _JobStream(job, source, cfg, rec, topics, frames, writer, bar).run()
         result.label_problems = labels.problems
     result.seconds = time.perf_counter() - t_start
     if not result.label_problems:  # a job with label problems stays unfinished for --resume
@@ -77,7 +83,8 @@ class _JobStream:
         self.frames, self.writer, self.bar, self.result = frames, writer, bar, frames.result
         self.tolerance_ns = int(cfg.pose_tolerance_ms * 1e6)
         self.hold_ns = int(cfg.sync_window_ms * 1e6)
-        self.sync: FrameSync[RawMessage] = FrameSync(cfg.k, self.hold_ns, self.tolerance_ns)
+        self.k = cfg.scans(rig.lidar)
+        self.sync: FrameSync[RawMessage] = FrameSync(self.k, self.hold_ns, self.tolerance_ns)
 
     def run(self) -> None:
         """Read the job's window of the recording and build every frame in it."""
@@ -92,8 +99,8 @@ class _JobStream:
 
     def _window(self) -> tuple[int | None, int | None]:
         """Log times to read: a chunk also reads the stretch before it, for its first frames' scans and poses."""
-        job, cfg = self.job, self.cfg
-        preroll = int((cfg.k / self.rig.lidar.scan_rate_hz) * NS) + self.hold_ns + self.tolerance_ns + NS
+        job = self.job
+        preroll = int(self.k * self.rig.lidar.scan_period_s * NS) + self.hold_ns + self.tolerance_ns + NS
         start = None if job.start_ns is None else job.start_ns - preroll
         stop = None if job.stop_ns is None else job.stop_ns + self.hold_ns + self.tolerance_ns
         return start, stop
@@ -111,7 +118,7 @@ class _JobStream:
             stamp = cloud.stamp_ns + offsets.lidar_ns
             if not self.sync.add_scan(Scan(cloud.xyz, stamp, cloud.offsets_ns)):
                 self.result.skip(Skip("duplicate_scan", f"{self.job.name}: two scans at {stamp} ns"))
-        elif msg.topic == self.topics.pose.topic:
+        elif self.topics.pose is not None and msg.topic == self.topics.pose.topic:
             for stamp, T in poses_of(self.rec.deserialize(msg), msg.msgtype, frames.world, frames.body):
                 self.sync.add_pose(stamp + offsets.pose_ns, T)
         elif target is not None and msg.topic == target.topic:

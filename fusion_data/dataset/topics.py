@@ -20,12 +20,13 @@ class JobTopics(NamedTuple):
 
     camera: str
     lidar: TopicInfo
-    pose: TopicInfo
+    pose: TopicInfo | None  # None: a rig that stands still (identity poses)
     target: TopicInfo | None  # automatic labels only
 
     @property
     def names(self) -> set[str]:
-        return {self.camera, self.lidar.topic, self.pose.topic} | ({self.target.topic} if self.target else set())
+        optional = {info.topic for info in (self.pose, self.target) if info is not None}
+        return {self.camera, self.lidar.topic} | optional
 
 
 def camera_topic(rec: Recording, rig: Rig) -> str:
@@ -45,16 +46,19 @@ def require_camera(rec: Recording, rig: Rig) -> str:
 
 
 def job_topics(rec: Recording, rig: Rig, cfg: BuildConfig) -> JobTopics:
-    """The camera, LiDAR, pose and (``labels.source: topic``) target-pose topics, checked by type.
+    """The camera, LiDAR, pose (when the rig has one) and (``labels.source: topic``) target-pose topics, checked
+    by type.
 
     Raises:
         InputError: one or more topics are missing or of a wrong type: all of
             them, the recording's topics, and its damage when it has some.
     """
-    roles = [("camera", camera_topic(rec, rig), CAMERA_TYPES), ("lidar", rig.topics.lidar, LIDAR_TYPES),
-             ("pose", rig.topics.pose, POSE_TYPES)]
+    roles = [("camera", camera_topic(rec, rig), CAMERA_TYPES), ("lidar", rig.topics.lidar, LIDAR_TYPES)]
+    if rig.topics.pose is not None:
+        roles.append(("pose", rig.topics.pose, POSE_TYPES))
     if cfg.labels.source == "topic":
         roles.append(("target pose", cfg.labels.topic or "", POSE_TYPES))
     rec.check_topics(roles)
     target = rec.topics[cfg.labels.topic] if cfg.labels.source == "topic" and cfg.labels.topic else None
-    return JobTopics(roles[0][1], rec.topics[rig.topics.lidar], rec.topics[rig.topics.pose], target)
+    pose = rec.topics[rig.topics.pose] if rig.topics.pose is not None else None
+    return JobTopics(roles[0][1], rec.topics[rig.topics.lidar], pose, target)

@@ -206,6 +206,8 @@ def _stamp(msg: object) -> int:
 _BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2BGR, "bayer_bggr8": cv2.COLOR_BayerRG2BGR,
           "bayer_gbrg8": cv2.COLOR_BayerGR2BGR, "bayer_grbg8": cv2.COLOR_BayerGB2BGR}
 _CHANNELS = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3, "mono8": 1, "mono16": 1, **{k: 1 for k in _BAYER}}
+#: The sensor_msgs/Image encodings :func:`image_to_bgr` reads.
+IMAGE_ENCODINGS = tuple(_CHANNELS)
 
 
 def image_to_bgr(msg: object) -> tuple[int, np.ndarray]:

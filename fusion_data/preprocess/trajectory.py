@@ -114,3 +114,19 @@ class PoseTrajectory:
             f"{self.source}: no pose at t={t} ns ({mode}): the nearest samples are further than "
             f"{self.tolerance_ns / 1e6:g} ms (nearest: {near})"
         )
+
+
+class FixedPose(PoseTrajectory):
+    """The pose of a rig that stands still: the identity at every time (a build without a pose topic).
+
+    Scans accumulated with it are not motion-compensated, which is right for
+    a fixed rig and for k = 1, and wrong for a moving one.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(np.zeros(1, np.int64), np.eye(4)[None], source="fixed rig")
+
+    def at(self, t_ns: np.ndarray | int, mode: Mode = "closest") -> np.ndarray:
+        """The identity (M, 4, 4) for each of the times (M,)."""
+        n = np.atleast_1d(np.asarray(t_ns)).shape[0]
+        return np.broadcast_to(np.eye(4), (n, 4, 4)).copy()

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from fusion_data.dataset.sidecar import BOX_CONVENTION, TRUTH_FORMAT, TRUTH_VERSION, truth_path
-from fusion_data.errors import InputError, StateError
+from fusion_data.errors import ConfigError, InputError, StateError
 from fusion_data.files import check_out_dir, fs_error, os_error_cause
 from fusion_data.lidar_models import Lidar
 from fusion_data.preprocess.geometry import invert, rot_to_quat
@@ -110,6 +110,17 @@ class _Stream:
         return np.arange(start, self.cursor)
 
 
+def pose_topic(rig: Rig) -> str:
+    """The rig's pose topic: the synthetic detector flies, so a rig without one cannot record it.
+
+    Raises:
+        ConfigError: the rig has no ``topics.pose``.
+    """
+    if rig.topics.pose is None:
+        raise ConfigError(f"rig {rig.name!r}: the synthetic detector flies, so its rig needs topics.pose")
+    return rig.topics.pose
+
+
 def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress: bool = False,
                rig: Rig | None = None) -> SynthSummary:
     """Write one synthetic recording and its ground-truth sidecar.
@@ -131,6 +142,7 @@ def synthesize(cfg: SynthConfig, out: Path, *, overwrite: bool = False, progress
     rig = rig or load_rig(cfg.rig)
     if cfg.lidar is not None:
         rig = rig.model_copy(update={"lidar": Lidar.model_validate(cfg.lidar)})
+    pose_topic(rig)  # before anything is written
     out = Path(out)
     truth_file = truth_path(out)
     _check_target(out, truth_file, overwrite)
@@ -233,7 +245,8 @@ class _Recorder:
         lidar_type = self.enc.livox_type if self.lidar_msg == "custom" else "sensor_msgs/msg/PointCloud2"
         scan_period = 1.0 / rig.lidar.scan_rate_hz
         pose_times = _stamps(r_time, cfg.rates.pose_hz, dur, 0.0, 2e-4)
-        self.topics = {"camera": cam_topic, "lidar": tp.lidar, "pose": tp.pose, "/tf_static": "/tf_static"}
+        pose = pose_topic(rig)
+        self.topics = {"camera": cam_topic, "lidar": tp.lidar, "pose": pose, "/tf_static": "/tf_static"}
         self.tf = w.add_topic("/tf_static", "tf2_msgs/msg/TFMessage", latched=True)
         self.streams: dict[str, _Stream] = {
             "camera": _Stream(w.add_topic(cam_topic, cam_type, sensor=True),
@@ -242,7 +255,7 @@ class _Recorder:
             "lidar": _Stream(w.add_topic(tp.lidar, lidar_type, sensor=True),
                              _stamps(r_time, rig.lidar.scan_rate_hz, dur - scan_period + 1e-9, 0.0, 0.0),
                              (scan_period + 0.001, scan_period + 0.003), r_time),
-            "pose": _Stream(w.add_topic(tp.pose, "geometry_msgs/msg/PoseStamped"), pose_times, (0.001, 0.004),
+            "pose": _Stream(w.add_topic(pose, "geometry_msgs/msg/PoseStamped"), pose_times, (0.001, 0.004),
                             r_time),
         }
         self.info = None
