@@ -119,8 +119,10 @@ class Scene:
         o_mean = o.mean(axis=0)
         spread = float(np.sqrt(((o - o_mean) ** 2).sum(axis=1).max()))
         axis = d.mean(axis=0)
-        axis /= np.linalg.norm(axis)
-        cone = float(np.arccos(np.clip((d @ axis).min(), -1.0, 1.0)))
+        norm = float(np.linalg.norm(axis))
+        # rays all round (a 360-degree sensor) may average to no direction: then the cone is the whole sphere
+        axis = axis / norm if norm > 1e-9 else np.array([1.0, 0.0, 0.0])
+        cone = float(np.arccos(np.clip((d @ axis).min(), -1.0, 1.0))) if norm > 1e-9 else np.pi
         ids = self.static_ids
         tab = self.table
         to_c = tab.t[ids] - o_mean
