@@ -470,25 +470,33 @@ def fit_lidar(sample: LidarSample) -> LidarFit | None:
     return _cone_or_rectangle(sample.directions, centre if abs(centre) > CENTRE_TOLERANCE_DEG else 0.0)
 
 
-def _close(measured: float, preset: float) -> bool:
-    return abs(measured - preset) <= max(PRESET_TOLERANCE_DEG, PRESET_TOLERANCE * abs(preset))
+def _fits(key: str, got: np.ndarray, want: np.ndarray, within: bool) -> bool:
+    """Whether measured angles match a preset's within the tolerance; ``within``: lie inside its view."""
+    if key == "beams":
+        return bool(got[0] <= want[0]) if within else bool(got[0] == want[0])
+    tol = np.maximum(PRESET_TOLERANCE_DEG, PRESET_TOLERANCE * np.abs(want))
+    if not within:
+        return bool(np.all(np.abs(got - want) <= tol))
+    outward = np.array([-1.0, 1.0]) if key == "vertical_range_deg" else np.ones(1)  # lower bound down, upper up
+    return bool(np.all((got - want) * outward <= tol))
 
 
-def match_preset(fit: LidarFit) -> str | None:
-    """The preset whose kind and angles the fit matches (the closest when several do), or None."""
+def match_preset(fit: LidarFit, within: bool = False) -> str | None:
+    """The preset whose kind and angles the fit matches (the closest when several do), or None.
+
+    ``within``: the preset whose view holds the measured one, for a LiDAR
+    that sees part of its view return nothing (the upper beams outdoors see sky).
+    """
     if fit.problem:
         return None
     found = []
     for name, preset in PRESETS.items():
         if preset["kind"] != fit.kind:
             continue
-        errors = []
-        for key in KIND_FIELDS[fit.kind]:
-            got, want = np.ravel(fit.angles[key]), np.ravel(preset[key])
-            ok = np.array_equal(got, want) if key == "beams" else all(map(_close, got, want))
-            errors.append(float(np.abs(got - want).sum()) if ok else np.inf)
-        if np.isfinite(sum(errors)):
-            found.append((sum(errors), name))
+        pairs = [(key, np.ravel(fit.angles[key]).astype(float), np.ravel(preset[key]).astype(float))
+                 for key in KIND_FIELDS[fit.kind]]
+        if all(_fits(key, got, want, within) for key, got, want in pairs):
+            found.append((sum(float(np.abs(got - want).sum()) for _, got, want in pairs), name))
     return min(found)[1] if found else None
 
 
@@ -774,9 +782,16 @@ class _Drafter:
         d.note("lidar.scan_rate_hz", rate_hz, f"measured {_rate_text(rate)}")
         if fit.problem:
             d.todo("lidar", fit.problem)
+        holding = None if preset else match_preset(fit, within=True)
+        if holding:
+            view = ", ".join(f"{k} {yaml_scalar(PRESETS[holding][k])}" for k in KIND_FIELDS[fit.kind])
+            d.todo("lidar", f"the returns cover {fit.describe()}, inside {holding}'s {view}: if part of the view "
+                   f"returned nothing (sky), the LiDAR may be the preset {holding} (then write model: {holding} "
+                   "and its angles)")
         if rate_hz is None:
             d.todo("lidar.scan_rate_hz", f"{sample.topic} holds one scan: give the scan rate and points per second")
-        match = f"; matches preset {preset}" if preset else "; no preset matches"
+        match = f"; matches preset {preset}" if preset else \
+            f"; no preset matches, the view lies inside {holding}'s" if holding else "; no preset matches"
         d.notes.append(f"lidar: {fit.describe()} from {how}, {per_scan:,.0f} points per scan, "
                        f"{_rate_text(rate)}{match}")
 

@@ -122,6 +122,23 @@ def test_the_yaml_loads_as_the_same_rig(draft, tmp_path):
     assert "# from TF: zed2_left_camera_optical_frame <- livox_frame (from /tf_static)" in draft.yaml_text()
 
 
+@pytest.mark.parametrize("preset,kind", [("livox-avia", "rectangular"), ("velodyne-vlp16", "spinning"),
+                                         ("livox-mid360", "non-repetitive-360")])
+def test_synthetic_lidars_of_each_kind(recording, tmp_path, preset, kind):
+    """The synthetic world scans with any preset (a VLP-16 writes velodyne PointCloud2 with a ring field)."""
+    draft = draft_rig([recording(duration_s=0.5, seed=1, format="bag", lidar=preset).path])
+    assert draft.lidar_fit is not None and draft.lidar_fit.kind == kind
+    if preset == "livox-mid360":  # its upper elevations see sky: a view inside the preset's, named as a TODO
+        assert match_preset(draft.lidar_fit) is None
+        assert any("the LiDAR may be the preset livox-mid360" in t for t in draft.todos)
+        return
+    assert draft.todos == []
+    path = tmp_path / "rig.yaml"
+    path.write_text(draft.yaml_text())
+    lidar = load_rig(path).lidar
+    assert (lidar.model, lidar.kind, lidar.scan_rate_hz) == (preset, kind, PRESETS[preset]["scan_rate_hz"])
+
+
 # -- recordings the synthetic world does not write ----------------------------------------------------
 
 
