@@ -83,11 +83,6 @@ class TfTree:
         elif not old.static and np.abs(old.T - T).max() > MOVE_TOLERANCE:
             old.moved = True
 
-    @property
-    def frames(self) -> set[str]:
-        """Every frame named in the tree."""
-        return set(self.edges) | {e.parent for e in self.edges.values()}
-
     def ancestors(self, frame: str) -> list[str]:
         """``frame`` and its parents up to the root of its tree."""
         out = [frame_name(frame)]
