@@ -198,6 +198,9 @@ def build_dataset(
         None, "--method", help="Up-sampling method.", show_default="discretized"),
     gamma: float | None = typer.Option(None, "--gamma", help="Discretisation (pixels).", show_default="0.1"),
     kernel: int | None = typer.Option(None, "--kernel", help="Up-sampling window l.", show_default="5"),
+    intrinsics: Literal["rig", "camera_info"] | None = typer.Option(
+        None, "--intrinsics", help="The camera's intrinsics: the rig's (a CameraInfo that disagrees warns), or "
+        "each recording's CameraInfo.", show_default="rig"),
     camera_fit: Literal["resize", "crop"] | None = typer.Option(
         None, "--camera-fit", help="Frames of a recording's own rig (manifest 'rig') to the dataset's size: resize, "
         "or crop the centre.", show_default="resize"),
@@ -226,6 +229,7 @@ def build_dataset(
     cfg = overlay_config(BuildConfig, config, {
         "k": k, "accumulate_ms": accumulate_ms, "method": method, "gamma": gamma, "kernel": kernel,
         "classes": list(_names(classes)) if classes is not None else None, "camera_fit": camera_fit,
+        "intrinsics": intrinsics,
         "splits.by": "frame" if split_by_frame else None, **label_options(labels, auto_label, truth, no_labels)})
     if show_config:
         typer.echo(dump_yaml(cfg), nl=False)
@@ -439,6 +443,57 @@ def demo(
     summary = run_demo(out, preset, dev, progress=_settings.progress, say=_say)
     typer.echo("\nTable III (mAP-50, %):\n" + summary.table_markdown)
     _say(f"\nreport: {summary.out / 'README.md'} (total {summary.total_seconds / 60:.1f} min)")
+
+
+rig_app = typer.Typer(help="A rig config from your own recording: draft it, then check it.", no_args_is_help=True)
+app.add_typer(rig_app, name="rig")
+
+
+@rig_app.command("init")
+def rig_init(
+    recordings: list[Path] = typer.Argument(..., help="Recording(s) of the rig (.bag, .mcap, ROS2 bag folders)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Rig YAML to write."),
+    partial: bool = typer.Option(False, "--partial", help="Draft a recording without a camera or LiDAR too "
+                                 "(TODOs in their place)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing rig file."),
+) -> None:
+    """Draft a rig from a recording: topics by type, the camera from CameraInfo, extrinsics from TF, the LiDAR's
+    kind, field of view and rate from its points; what it cannot decide is a TODO line."""
+    from fusion_data.errors import StateError
+    from fusion_data.files import atomic_write, check_out_file, fs_error
+    from fusion_data.rig_draft import draft_rig
+
+    check_out_file(out, "rig file")
+    if out.exists() and not overwrite:
+        raise StateError(f"{out}: already exists; use --overwrite to replace it")
+    draft = draft_rig(recordings, partial=partial)
+    try:
+        atomic_write(out, draft.yaml_text())
+    except OSError as err:
+        raise fs_error(out, err) from err
+    for line in draft.summary():
+        _say(line)
+    todos = f" ({len(draft.todos)} TODO(s) to fill in)" if draft.todos else ""
+    _say(f"wrote {out}{todos}; next: fusion rig check {recordings[0]} --rig {out}")
+
+
+@rig_app.command("check")
+def rig_check(
+    recordings: list[Path] = typer.Argument(..., help="Recording(s) to compare the rig with."),
+    rig: str = typer.Option(..., "--rig", help="Rig preset name or YAML."),
+    overlay: Path | None = typer.Option(None, "--overlay", help="PNG of one frame with the LiDAR drawn on it, "
+                                        "coloured by range.", show_default="none"),
+) -> None:
+    """Compare a rig with a recording (CameraInfo, image size, frame ids, topic types, rates, field of view) and
+    draw the LiDAR on one frame; exits 1 when the rig disagrees with the recording."""
+    from fusion_data.rig import load_rig
+    from fusion_data.rig_check import check_rig
+
+    report = check_rig(recordings, load_rig(rig), overlay)
+    for line in report.lines():
+        typer.echo(line)
+    if report.problems:
+        raise typer.Exit(1)
 
 
 bench = typer.Typer(help="Benchmarks: medians and ratios against each baseline, measured in the same run.",

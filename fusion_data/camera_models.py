@@ -49,6 +49,11 @@ CAMERA_MODEL_PARAMS: dict[str, int] = {
     "OPENCV_FISHEYE": 8,
 }
 
+#: The sensor_msgs/Image encodings the decoder reads (``fusion_data.ingest.decode.image_to_bgr``), which a
+#: rig's ``camera.encoding`` may name.
+IMAGE_ENCODINGS = ("bgra8", "rgba8", "bgr8", "rgb8", "mono8", "mono16", "bayer_rggb8", "bayer_bggr8",
+                   "bayer_gbrg8", "bayer_grbg8")
+
 FISHEYE: CameraModelName = "OPENCV_FISHEYE"
 #: The models with one focal length f (fx = fy) followed by cx, cy.
 _ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")

@@ -134,22 +134,28 @@ class Lidar(StrictModel):
         """How many scans ``ms`` milliseconds of accumulation hold (at least one)."""
         return max(1, round(ms * 1e-3 * self.scan_rate_hz))
 
-    def in_view(self, directions: np.ndarray) -> np.ndarray:
-        """Whether each direction (N, 3) in the LiDAR frame lies in the field of view (N,) bool."""
+    def in_view(self, directions: np.ndarray, margin_deg: float = 0.0) -> np.ndarray:
+        """Whether each direction (N, 3) in the LiDAR frame lies in the field of view (N,) bool.
+
+        ``margin_deg`` widens the view on every side: a sensor's outermost
+        beams sit on its limits, and points stored as float32 land on either
+        side of them.
+        """
         import numpy as np
 
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         x, y, z = d[:, 0], d[:, 1], d[:, 2]
+        m = margin_deg
         if self.kind == "circular":
             angle = np.degrees(np.arctan2(np.hypot(y, z), x))
-            return angle <= (self.fov_deg or 0) / 2
+            return angle <= (self.fov_deg or 0) / 2 + m
         elevation = np.degrees(np.arctan2(z, np.hypot(x, y)))
         if self.kind == "rectangular":
             azimuth = np.degrees(np.arctan2(y, x))
-            return (np.abs(azimuth) <= (self.horizontal_fov_deg or 0) / 2) & \
-                (np.abs(elevation) <= (self.vertical_fov_deg or 0) / 2)
+            return (np.abs(azimuth) <= (self.horizontal_fov_deg or 0) / 2 + m) & \
+                (np.abs(elevation) <= (self.vertical_fov_deg or 0) / 2 + m)
         lo, hi = self.vertical_range_deg or (0.0, 0.0)
-        return (elevation >= lo) & (elevation <= hi) & (np.linalg.norm(d, axis=1) > 0)
+        return (elevation >= lo - m) & (elevation <= hi + m) & (np.linalg.norm(d, axis=1) > 0)
 
     def describe(self) -> str:
         """One line: model, kind, angles and rates."""

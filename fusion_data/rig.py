@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from fusion_data.camera_models import (
+    IMAGE_ENCODINGS,
     CameraModelName,
     camera_info_distortion,
     decompose_projection,
@@ -24,7 +25,6 @@ from fusion_data.camera_models import (
 )
 from fusion_data.config import StrictModel, load_model, resolve_preset
 from fusion_data.errors import ConfigError
-from fusion_data.ingest.decode import IMAGE_ENCODINGS
 from fusion_data.lidar_models import Lidar
 
 #: How far a configured rotation may be from orthonormal before it is taken for a typo.

@@ -10,7 +10,7 @@ disagreement:
   rig's camera, or its distortion coefficients other than the rig's; an
   image size other than the rig's; camera or LiDAR header frame ids other
   than ``rig.frames``; more than 1 % of the LiDAR's returns outside the rig
-  LiDAR's field of view;
+  LiDAR's field of view (widened by half a degree);
 - warnings: an optional topic (camera_info, velocity, imu, target or
   distractor pose) missing; a camera or LiDAR rate more than 10 % off the
   rig's; a few returns outside the field of view; a fixed TF chain between
@@ -66,6 +66,9 @@ RATE_TOLERANCE = 0.10
 #: Shares of LiDAR returns outside the rig's field of view that are a problem, and a warning.
 OUTSIDE_PROBLEM = 0.01
 OUTSIDE_WARNING = 0.002
+#: Degrees a return may lie beyond the rig's field of view and still count as in it (outermost beams on the
+#: limits, float32 points, data-sheet angles rounded).
+VIEW_MARGIN_DEG = 0.5
 #: How far TF may be from the rig's extrinsics: degrees of rotation, metres of translation.
 TF_ROTATION_DEG = 0.5
 TF_TRANSLATION_M = 0.02
@@ -237,7 +240,7 @@ class _Checker:
         if not len(sample.directions):
             self.result.warnings.append(f"lidar: no returns in the first scans of {topic}")
             return
-        outside = float(np.mean(~lidar.in_view(sample.directions)))
+        outside = float(np.mean(~lidar.in_view(sample.directions, VIEW_MARGIN_DEG)))
         text = (f"lidar: {outside:.1%} of {len(sample.directions):,} returns of {topic} lie outside the rig's "
                 f"field of view {lidar.describe()}")
         if outside > OUTSIDE_PROBLEM:

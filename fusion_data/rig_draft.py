@@ -52,8 +52,8 @@ from fusion_data.ingest.decode import (
     LIDAR_TYPES,
     POSE_TYPES,
     VELOCITY_TYPES,
-    _field_view,
     decode_cloud,
+    field_view,
     image_to_bgr,
     read_pointcloud2,
 )
@@ -357,7 +357,7 @@ def _rings(msg_data: bytes | memoryview, cdr: bool) -> set[int] | None:
     layout = read_pointcloud2(msg_data, cdr)
     if "ring" not in layout.fields:
         return None
-    return {int(v) for v in np.unique(_field_view(layout, "ring"))}
+    return {int(v) for v in np.unique(field_view(layout, "ring"))}
 
 
 def sample_lidar(rec: Recording, topic: str, seconds: float = SAMPLE_S) -> LidarSample:

@@ -110,3 +110,20 @@ def test_classes_from_the_command_line(recording, tmp_path):
     assert yaml.safe_load((tmp_path / "ds" / "dataset.yaml").read_text())["classes"] == ["target", "distractor"]
     ids = {line.split()[0] for r in ds.rows for line in (tmp_path / "ds" / r.label).read_text().splitlines()}
     assert ids == {"1"}  # the distractor is labelled now, as class 1
+
+
+def test_a_rig_off_the_recordings_camera_info_warns_or_takes_it(recording, tmp_path):
+    rec = recording(format="bag").path
+
+    def shift_cx(d):
+        d["camera"]["params"][2] += 1.0
+
+    off, _ = _rig(shift_cx)
+    with pytest.warns(UserWarning, match=r"disagrees with the recording's CameraInfo .*cx: rig .*1\.00 px apart"):
+        build_dataset(_entry(rec), off, BuildConfig(k=10), tmp_path / "off")
+    taken = build_dataset(_entry(rec), off, BuildConfig(k=10, intrinsics="camera_info"), tmp_path / "taken")
+    right = build_dataset(_entry(rec), RIG, BuildConfig(k=10), tmp_path / "right")
+    a, b = Dataset(taken.out), Dataset(right.out)
+    assert len(a.rows) == len(b.rows) > 5
+    for ra, rb in zip(a.rows[::4], b.rows[::4], strict=False):  # the recording's own camera, not the rig's
+        np.testing.assert_allclose(a.load(ra).xyz, b.load(rb).xyz, atol=2e-3)

@@ -338,3 +338,26 @@ def test_projection_matrix_and_rotation_together_are_refused(tmp_path):
     rig = load_rig(PRESET)
     data["extrinsics"]["T_cam_lidar"]["P"] = (rig.camera.K @ rig.extrinsics.T_cam_lidar.matrix()[:3]).tolist()
     assert "either R and t, or P" in _config_error(_write(tmp_path / "rig.yaml", data))
+
+
+def test_the_rig_takes_every_encoding_the_decoder_reads():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from fusion_data.camera_models import IMAGE_ENCODINGS
+    from fusion_data.config import validate
+    from fusion_data.errors import ConfigError
+    from fusion_data.ingest.decode import image_to_bgr
+
+    doc = load_rig("bit-mid40-zed2").model_dump(mode="json")
+    for enc in IMAGE_ENCODINGS:
+        doc["camera"]["encoding"] = enc
+        assert validate(Rig, doc, "rig.yaml").camera.encoding == enc
+        ch = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3}.get(enc, 1) * (2 if enc == "mono16" else 1)
+        msg = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=1, nanosec=0)), height=4, width=6,
+                              step=6 * ch, encoding=enc, is_bigendian=0, data=np.zeros(4 * 6 * ch, np.uint8))
+        assert image_to_bgr(msg)[1].shape == (4, 6, 3)  # the decoder reads it
+    doc["camera"]["encoding"] = "yuv422"
+    with pytest.raises(ConfigError, match="yuv422.*mono16"):
+        validate(Rig, doc, "rig.yaml")

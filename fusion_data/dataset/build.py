@@ -47,6 +47,8 @@ from fusion_data.files import check_out_dir
 from fusion_data.ingest.recording import Recording, recording_name
 from fusion_data.processes import sigterm_raises
 from fusion_data.rig import Rig
+from fusion_data.rig_check import camera_from_info, camera_info_problems
+from fusion_data.rig_draft import first_message
 
 __all__ = ["SKIP_REASONS", "BuildSummary", "Job", "JobResult", "build_dataset", "run_job"]
 
@@ -118,11 +120,34 @@ def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfi
         for e in entries:
             e.split = None
     for e in entries:  # every recording opens and has its topics before anything is written
+        _check_camera_info(e, rig, cfg)
         if e.rig is not None:
             fit_camera(e.rig.camera, rig.camera.width, rig.camera.height, cfg.camera_fit, f"{e.paths[0]}")
         with Recording(e.paths, name=e.name) as rec:
             job_topics(rec, e.rig or rig, cfg)
     return cfg
+
+
+def _check_camera_info(entry: Entry, rig: Rig, cfg: BuildConfig) -> None:
+    """Compare the rig's camera with the recording's first CameraInfo (when both name one): a warning when they
+    disagree by more than half a pixel, or, with ``intrinsics: camera_info``, the recording's own camera
+    (its entry then carries a rig with that camera)."""
+    own = entry.rig or rig
+    topic = own.topics.camera_info
+    if topic is None:
+        return
+    with Recording(entry.paths, name=entry.name) as rec:
+        if topic not in rec.topics:
+            return
+        info = first_message(rec, topic)
+    rectified = "rect" in own.topics.camera.lower()
+    if cfg.intrinsics == "camera_info":
+        entry.rig = own.model_copy(update={"camera": camera_from_info(info, rectified, f"{entry.paths[0]} {topic}")})
+        return
+    problems = camera_info_problems(own.camera, info, rectified)
+    if problems:
+        warnings.warn(f"{entry.paths[0]}: the rig {own.name!r} disagrees with the recording's CameraInfo {topic}: "
+                      f"{'; '.join(problems)}; --intrinsics camera_info takes the recording's", stacklevel=4)
 
 
 def _resolve_scans(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfig:

@@ -110,6 +110,9 @@ class BuildConfig(StrictModel):
     sync_window_ms: float = Field(500.0, gt=0, allow_inf_nan=False,
                                   description="how long a frame waits for late scans and poses")
     frame_stride: int = Field(1, ge=1, description="keep every n-th camera frame")
+    intrinsics: Literal["rig", "camera_info"] = Field(
+        "rig", description="the camera's intrinsics: the rig's (a recording's CameraInfo more than 0.5 px off "
+        "warns), or each recording's own CameraInfo")
     camera_fit: Literal["resize", "crop"] = Field("resize", description="how frames of a recording's own rig "
                                                   "become the dataset's image size: resize, or crop the centre")
     classes: list[str] = Field(default_factory=lambda: ["target"])

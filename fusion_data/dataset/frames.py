@@ -30,7 +30,7 @@ from fusion_data.errors import FusionError
 from fusion_data.ingest.decode import image_to_bgr
 from fusion_data.ingest.recording import RawMessage, Recording
 from fusion_data.preprocess.camera import CameraModel
-from fusion_data.preprocess.pipeline import FramePreprocessor
+from fusion_data.preprocess.pipeline import FramePreprocessor, FrameXYZ
 from fusion_data.preprocess.trajectory import FixedPose, PoseLookupError
 from fusion_data.preprocess.upsample import UpsampleParams
 from fusion_data.rig import Camera, Rig
@@ -52,35 +52,23 @@ def preprocessor(rig: Rig, cfg: BuildConfig, camera_config: Camera | None = None
                              cfg.scans(rig.lidar), params, cfg.deskew, cfg.pose_mode)
 
 
-class FrameBuilder:
-    """Turns one job's camera messages into samples (or counted skips), in the order they come."""
+class FramePreparer:
+    """A job's camera messages as images with their XYZ: the checks and pc_pre the build and ``fusion detect``
+    share, every skip counted in the job's result.
 
-    def __init__(self, job: Job, cfg: BuildConfig, rec: Recording, topics: JobTopics, labels: LabelSource,
-                 pre: FramePreprocessor, fit: CameraFit, camera_offset_ns: int, done: set[str],
-                 result: JobResult) -> None:
-        self.job, self.cfg, self.rec, self.topics, self.labels = job, cfg, rec, topics, labels
-        self.pre, self.camera, self.fit, self.camera_offset_ns = pre, pre.camera, fit, camera_offset_ns
-        self.done, self.result = done, result
+    :meth:`frame` decodes and keeps the frames of this job the stride keeps
+    (cheap); :meth:`lidar` checks the size, scans and pose and runs pc_pre
+    (the expensive part, after the caller's own checks).
+    """
+
+    def __init__(self, job: Job, cfg: BuildConfig, rec: Recording, topics: JobTopics, pre: FramePreprocessor,
+                 fit: CameraFit, camera_offset_ns: int, result: JobResult) -> None:
+        self.job, self.cfg, self.rec, self.topics = job, cfg, rec, topics
+        self.pre, self.fit, self.camera_offset_ns, self.result = pre, fit, camera_offset_ns, result
         self.seen: set[int] = set()
         self.kept = 0  # frames past the duplicate check, for the stride
 
-    def build(self, msg: RawMessage, sync: FrameSync[RawMessage]) -> Sample | None:
-        """The sample of a camera message, or None (skipped, not this chunk's, or built before)."""
-        frame = self._frame(msg)
-        if frame is None:
-            return None
-        raw_stamp, t, bgr = frame
-        sid = sample_id(self.job.name, t)
-        if sid in self.done:
-            return None
-        built = self._sample(sid, raw_stamp, t, bgr, sync)
-        if isinstance(built, Skip):
-            self.result.skip(built)
-            return None
-        self.result.samples += 1
-        return built
-
-    def _frame(self, msg: RawMessage) -> tuple[int, int, np.ndarray] | None:
+    def frame(self, msg: RawMessage) -> tuple[int, int, np.ndarray] | None:
         """(recorded stamp, time, image) of a frame of this job the stride keeps; skips counted."""
         name = self.job.name
         try:
@@ -103,9 +91,10 @@ class FrameBuilder:
             return None
         return raw_stamp, t, bgr
 
-    def _sample(self, sid: str, raw_stamp: int, t: int, bgr: np.ndarray,
-                sync: FrameSync[RawMessage]) -> Sample | Skip:
-        name, cam, k, source = self.job.name, self.camera, self.pre.k, self.fit.source
+    def lidar(self, t: int, bgr: np.ndarray, sync: FrameSync[RawMessage]) -> tuple[FrameXYZ, np.ndarray] | Skip:
+        """The frame's XYZ image and the detector's pose T_world_body at ``t``, or why there is none (not
+        counted: the caller counts what it skips)."""
+        name, k, source = self.job.name, self.pre.k, self.fit.source
         if bgr.shape[:2] != (source.height, source.width):
             return Skip("image_size", f"{name}: image {bgr.shape[1]}x{bgr.shape[0]}, rig camera "
                         f"{source.width}x{source.height}")
@@ -117,11 +106,41 @@ class FrameBuilder:
         if track is None:
             return Skip("no_pose", f"{name}: no pose message before {t} ns")
         try:
-            xyz = self.pre(scans, track, t)
-            T_world_body = track.at(t, self.cfg.pose_mode)[0]
+            return self.pre(scans, track, t), track.at(t, self.cfg.pose_mode)[0]
         except PoseLookupError as err:
             return Skip("no_pose", str(err))
-        target = self.topics.target
+
+
+class FrameBuilder:
+    """Turns one job's camera messages into samples (or counted skips), in the order they come."""
+
+    def __init__(self, prep: FramePreparer, labels: LabelSource, done: set[str]) -> None:
+        self.prep, self.labels, self.done, self.result = prep, labels, done, prep.result
+        self.job, self.cfg, self.camera = prep.job, prep.cfg, prep.pre.camera
+
+    def build(self, msg: RawMessage, sync: FrameSync[RawMessage]) -> Sample | None:
+        """The sample of a camera message, or None (skipped, not this chunk's, or built before)."""
+        frame = self.prep.frame(msg)
+        if frame is None:
+            return None
+        raw_stamp, t, bgr = frame
+        sid = sample_id(self.job.name, t)
+        if sid in self.done:
+            return None
+        built = self._sample(sid, raw_stamp, t, bgr, sync)
+        if isinstance(built, Skip):
+            self.result.skip(built)
+            return None
+        self.result.samples += 1
+        return built
+
+    def _sample(self, sid: str, raw_stamp: int, t: int, bgr: np.ndarray,
+                sync: FrameSync[RawMessage]) -> Sample | Skip:
+        lidar = self.prep.lidar(t, bgr, sync)
+        if isinstance(lidar, Skip):
+            return lidar
+        xyz, T_world_body = lidar
+        name, cam, target = self.job.name, self.camera, self.prep.topics.target
         targets = sync.target_track(f"{name} {target.topic}") if target is not None else None
         boxes = self.labels.boxes(LabelQuery(sid, name, t, raw_stamp, T_world_body, targets))
         if isinstance(boxes, Skip):
@@ -130,4 +149,5 @@ class FrameBuilder:
         split = self.job.split or frame_split(sid, self.cfg.splits.ratios, self.cfg.splits.seed)
         row = SampleRow(sid, split, self.job.subset, name, t, xyz.projected, int(xyz.valid.sum()), len(boxes),
                         f"rgb/{sid}.png", f"xyz/{sid}.png", f"labels/{sid}.txt")
-        return Sample(self.fit.image(bgr), xyz.xyz, xyz.valid, to_yolo_lines(boxes, cam.width, cam.height), row)
+        return Sample(self.prep.fit.image(bgr), xyz.xyz, xyz.valid, to_yolo_lines(boxes, cam.width, cam.height),
+                      row)

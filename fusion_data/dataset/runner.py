@@ -1,9 +1,8 @@
 """Building one job: its recording's messages through the sync, ready frames into samples, samples to disk.
 
-The recording streams through once in log-time order (a chunk also reads the
-stretch before it, for its first frames' scans). Scans and poses are decoded
-into the :class:`~fusion_data.dataset.sync.FrameSync`; each camera frame whose
-wait is over becomes a sample (:class:`~fusion_data.dataset.frames.FrameBuilder`)
+The recording streams through once (:class:`~fusion_data.dataset.stream.FrameLoop`,
+the loop ``fusion detect`` shares); each camera frame whose wait is over
+becomes a sample (:class:`~fusion_data.dataset.frames.FrameBuilder`)
 that the :class:`~fusion_data.dataset.writer.SampleWriter` writes. A job whose
 part list already holds samples (``--resume``) skips those; a finished job
 leaves its result beside its part list, unless labels were missing.
@@ -21,19 +20,16 @@ from typing import Any
 
 from fusion_data.dataset.camera_fit import fit_camera
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.dataset.frames import FrameBuilder, preprocessor
+from fusion_data.dataset.frames import FrameBuilder, FramePreparer, preprocessor
 from fusion_data.dataset.jobs import Job, JobResult
 from fusion_data.dataset.label_sources import label_source
 from fusion_data.dataset.parts import done_path, done_rows, part_path
-from fusion_data.dataset.skips import Skip
-from fusion_data.dataset.sync import NS, FrameSync
+from fusion_data.dataset.stream import FrameLoop
+from fusion_data.dataset.sync import FrameSync
 from fusion_data.dataset.topics import JobTopics, job_topics
 from fusion_data.dataset.writer import SampleWriter
-from fusion_data.errors import FusionError
 from fusion_data.files import atomic_write, fs_error
-from fusion_data.ingest.decode import decode_cloud, poses_of
 from fusion_data.ingest.recording import RawMessage, Recording
-from fusion_data.preprocess.accumulate import Scan
 from fusion_data.rig import Rig
 
 
@@ -60,9 +56,10 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
         topics = job_topics(rec, source, cfg)
         pre = preprocessor(source, cfg, fit.camera)
         labels = label_source(cfg, Path(job.paths[0]), pre.camera, source, fit)
-        frames = FrameBuilder(job, cfg, rec, topics, labels, pre, fit, source.time_offsets.camera_ns, done, result)
+        prep = FramePreparer(job, cfg, rec, topics, pre, fit, source.time_offsets.camera_ns, result)
+        frames = FrameBuilder(prep, labels, done)
         with SampleWriter(out, part_path(out, job.key)) as writer, _bar(job, rec, topics, progress, position) as bar:
-            _JobStream(job, source, cfg, rec, topics, frames, writer, bar).run()
+            FrameLoop(job, source, cfg, rec, topics, result, _Builder(frames, writer, bar)).run()
         result.label_problems = labels.problems
     result.seconds = time.perf_counter() - t_start
     if not result.label_problems:  # a job with label problems stays unfinished for --resume
@@ -74,68 +71,19 @@ def run_job(job: Job, rig: Rig, cfg: BuildConfig, out: Path, progress: bool = Fa
     return result
 
 
-class _JobStream:
-    """The message loop of one job: scans and poses into the sync, ready frames built and written."""
+class _Builder:
+    """The build's handler of ready frames: each one a sample, written; the bar moved on."""
 
-    def __init__(self, job: Job, rig: Rig, cfg: BuildConfig, rec: Recording, topics: JobTopics,
-                 frames: FrameBuilder, writer: SampleWriter, bar: Any) -> None:
-        self.job, self.rig, self.cfg, self.rec, self.topics = job, rig, cfg, rec, topics
-        self.frames, self.writer, self.bar, self.result = frames, writer, bar, frames.result
-        self.tolerance_ns = int(cfg.pose_tolerance_ms * 1e6)
-        self.hold_ns = int(cfg.sync_window_ms * 1e6)
-        self.k = cfg.scans(rig.lidar)
-        self.sync: FrameSync[RawMessage] = FrameSync(self.k, self.hold_ns, self.tolerance_ns)
+    def __init__(self, frames: FrameBuilder, writer: SampleWriter, bar: Any) -> None:
+        self.frames, self.writer, self.bar = frames, writer, bar
 
-    def run(self) -> None:
-        """Read the job's window of the recording and build every frame in it."""
-        for msg in self.rec.messages(self.topics.names, *self._window()):
-            if not self._take(msg):
-                continue
-            for frame in self.sync.ready(msg.log_ns):
-                self._build(frame)
-            self.sync.trim()
-        for frame in self.sync.drain():
-            self._build(frame)
-
-    def _window(self) -> tuple[int | None, int | None]:
-        """Log times to read: a chunk also reads the stretch before it, for its first frames' scans and poses."""
-        job = self.job
-        preroll = int(self.k * self.rig.lidar.scan_period_s * NS) + self.hold_ns + self.tolerance_ns + NS
-        start = None if job.start_ns is None else job.start_ns - preroll
-        stop = None if job.stop_ns is None else job.stop_ns + self.hold_ns + self.tolerance_ns
-        return start, stop
-
-    def _take(self, msg: RawMessage) -> bool:
-        """Put a message where it belongs; False for a scan that does not decode (counted)."""
-        offsets, frames = self.rig.time_offsets, self.rig.frames
-        target = self.topics.target
-        if msg.topic == self.topics.lidar.topic:
-            try:
-                cloud = decode_cloud(msg.msgtype, msg.data, msg.serialization)
-            except FusionError as err:
-                self.result.skip(Skip("lidar_decode", str(err)))
-                return False
-            stamp = cloud.stamp_ns + offsets.lidar_ns
-            if not self.sync.add_scan(Scan(cloud.xyz, stamp, cloud.offsets_ns)):
-                self.result.skip(Skip("duplicate_scan", f"{self.job.name}: two scans at {stamp} ns"))
-        elif self.topics.pose is not None and msg.topic == self.topics.pose.topic:
-            for stamp, T in poses_of(self.rec.deserialize(msg), msg.msgtype, frames.world, frames.body):
-                self.sync.add_pose(stamp + offsets.pose_ns, T)
-        elif target is not None and msg.topic == target.topic:
-            for stamp, T in poses_of(self.rec.deserialize(msg), msg.msgtype, frames.world,
-                                     self.cfg.labels.target_frame):
-                self.sync.add_target(stamp + offsets.pose_ns, T)
-        else:
-            self.sync.add_frame(msg.log_ns, msg)
-        return True
-
-    def _build(self, msg: RawMessage) -> None:
-        before = self.result.frames
-        sample = self.frames.build(msg, self.sync)
+    def __call__(self, msg: RawMessage, sync: FrameSync[RawMessage]) -> None:
+        before = self.frames.result.frames
+        sample = self.frames.build(msg, sync)
         if sample is not None:
             self.writer.submit(sample)
         if self.bar is not None:
-            self.bar.update(self.result.frames - before)
+            self.bar.update(self.frames.result.frames - before)
 
 
 @contextmanager

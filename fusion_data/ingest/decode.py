@@ -91,7 +91,7 @@ def read_pointcloud2(data: bytes | memoryview, cdr: bool) -> PointCloudLayout:
     return PointCloudLayout(stamp, frame, height, width, fields, big, point_step, row_step, block)
 
 
-def _field_view(layout: PointCloudLayout, name: str) -> np.ndarray:
+def field_view(layout: PointCloudLayout, name: str) -> np.ndarray:
     """One field of every point as a strided view (height * width,)."""
     offset, kind, count = layout.fields[name]
     dt = np.dtype(kind).newbyteorder(">" if layout.big_endian else "<")
@@ -110,13 +110,13 @@ def _point_offsets(layout: PointCloudLayout) -> np.ndarray | None:
     f = layout.fields
     stamp = layout.stamp_ns
     if "time_sec" in f and "time_nsec" in f:
-        sec = _field_view(layout, "time_sec").astype(np.int64)
-        nsec = _field_view(layout, "time_nsec").astype(np.int64)
+        sec = field_view(layout, "time_sec").astype(np.int64)
+        nsec = field_view(layout, "time_nsec").astype(np.int64)
         return sec * 1_000_000_000 + nsec - stamp
     for name in ("timestamp", "time", "t", "offset_time", "time_offset"):
         if name not in f:
             continue
-        v = _field_view(layout, name)
+        v = field_view(layout, name)
         if v.dtype.kind == "f":
             v64 = v.astype(np.float64)
             top = float(np.nanmax(np.abs(v64))) if v64.size else 0.0
@@ -135,7 +135,7 @@ def decode_pointcloud2(data: bytes | memoryview, cdr: bool) -> Cloud:
     for axis in "xyz":
         if axis not in layout.fields:
             raise WireError(f"PointCloud2 has no {axis!r} field (fields: {', '.join(layout.fields)})")
-    xyz = np.stack([_field_view(layout, a) for a in "xyz"], axis=1).astype(np.float32)
+    xyz = np.stack([field_view(layout, a) for a in "xyz"], axis=1).astype(np.float32)
     return Cloud(layout.stamp_ns, layout.frame_id, xyz, _point_offsets(layout))
 
 
@@ -206,8 +206,6 @@ def _stamp(msg: object) -> int:
 _BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2BGR, "bayer_bggr8": cv2.COLOR_BayerRG2BGR,
           "bayer_gbrg8": cv2.COLOR_BayerGR2BGR, "bayer_grbg8": cv2.COLOR_BayerGB2BGR}
 _CHANNELS = {"bgra8": 4, "rgba8": 4, "bgr8": 3, "rgb8": 3, "mono8": 1, "mono16": 1, **{k: 1 for k in _BAYER}}
-#: The sensor_msgs/Image encodings :func:`image_to_bgr` reads.
-IMAGE_ENCODINGS = tuple(_CHANNELS)
 
 
 def image_to_bgr(msg: object) -> tuple[int, np.ndarray]:
