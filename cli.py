@@ -387,6 +387,48 @@ def table_(
         _say(f"wrote {written}, table.csv, table.tex")
 
 
+@app.command()
+def detect(
+    recordings: list[Path] = typer.Argument(..., help="Recordings (.bag, .mcap, ROS2 bag folders)."),
+    model: Path = typer.Option(..., "--model", "-m", help="Checkpoint (.pt), ONNX or TorchScript file."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for detections.jsonl, track.csv, summary.json."),
+    rig: str = typer.Option("bit-mid40-zed2", "--rig", help="Rig preset name or YAML."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
+    conf: float = typer.Option(0.25, "--conf", min=0.0, max=1.0, help="Score threshold of kept detections."),
+    every: int = typer.Option(1, "--every", min=1, help="Every n-th camera frame."),
+    batch: int = typer.Option(4, "--batch", min=1, help="Frames per network call."),
+    motion: Literal["static", "constant_velocity"] = typer.Option(
+        "static", "--motion", help="The vEKF's target: static (the paper) or moving at a constant velocity."),
+    video: Path | None = typer.Option(None, "--video", help="Also write the camera with boxes and the estimate "
+                                      "(mp4).", show_default="none"),
+) -> None:
+    """Run a trained model on recordings: detections per camera frame, the target's 3D position by Algorithm 1,
+    its track by the vEKF, and Table IV where the recording has the target's true pose."""
+    from fusion_eval.detect import DetectOptions
+    from fusion_eval.detect import detect as run
+
+    from fusion_data.files import check_out_file
+    from fusion_data.rig import load_rig
+
+    if video is not None:
+        check_out_file(video, "video file")
+    options = DetectOptions(conf=conf, every=every, batch=batch, motion=motion, video=video)
+    summary = run(recordings, model, out, load_rig(rig), None, options, device=device, progress=_settings.progress,
+                  say=_say)
+    _say(f"wrote {summary.out}: detections.jsonl, track.csv, detections.coco.json, summary.json"
+         + (f", {video}" if video else ""))
+    for name, table in (summary.table4 or {}).items():
+        for key, label in (("vekf", "vEKF"), ("algorithm1", "Algorithm 1")):
+            if key in table:
+                rmse = table[key]["rmse"]
+                _say(f"  {name}: {label} RMSE x/y/z {rmse[0]:.3f} / {rmse[1]:.3f} / {rmse[2]:.3f} m over "
+                     f"{table[key]['n']} estimates")
+    if summary.damage:
+        for line in summary.damage:
+            typer.echo(f"fusion: error: {line}", err=True)
+        raise typer.Exit(2)
+
+
 @app.command("export")
 def export_(
     checkpoint: Path = typer.Argument(..., help="Checkpoint (.pt) to export."),

@@ -46,6 +46,7 @@ class Runner:
     decoded: Callable[[torch.Tensor], torch.Tensor]
     device: torch.device
     architecture: str = DEFAULT_ARCHITECTURE
+    dataset: dict | None = None  # the training dataset's identity, where the file records it (checkpoints)
 
     def identity(self) -> dict:
         """What results files record about the model."""
@@ -98,7 +99,8 @@ def load_runner(path: str | Path, device: str = "cpu") -> Runner:
                   list(meta.get("channels") or MODALITY_CHANNELS[meta["modality"]]),
                   [str(c) for c in meta["classes"]], norm, [list(a) for a in meta["anchors"]],
                   (int(meta["imgsz"][0]), int(meta["imgsz"][1])), sha256_file(path)[0], decoded, dev,
-                  meta.get("architecture", meta.get("model", {}).get("architecture", DEFAULT_ARCHITECTURE)))
+                  meta.get("architecture", meta.get("model", {}).get("architecture", DEFAULT_ARCHITECTURE)),
+                  meta.get("dataset") if isinstance(meta.get("dataset"), dict) else None)
 
 
 def _checkpoint(path: Path, dev: torch.device) -> tuple[dict, Callable[[torch.Tensor], torch.Tensor]]:

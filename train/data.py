@@ -134,6 +134,15 @@ class Letterbox:
         return out
 
 
+def letterboxed(bgr: np.ndarray, png: np.ndarray, boxes: np.ndarray, imgsz: tuple[int, int]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Letterbox]:
+    """A frame (BGR, XYZ as its PNG codes, boxes) letterboxed into the network input: what evaluation and
+    ``fusion detect`` feed a model, and the map back to the frame's pixels."""
+    s, shift = augment.letterbox_params((bgr.shape[1], bgr.shape[0]), imgsz)
+    bgr, png, boxes = augment.affine(bgr, png, boxes, s, shift, imgsz)
+    return bgr, png, boxes, Letterbox(s, shift)
+
+
 class DetectionDataset(torch.utils.data.Dataset):
     """Samples of one split as ``(input, targets, index)``; keys are ``(index, epoch)`` pairs.
 
@@ -189,9 +198,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         index, epoch = key if isinstance(key, tuple) else (key, 0)
         cfg = self.augment
         if cfg is None:
-            bgr, png, boxes = self._raw(index)
-            lb = self.letterbox(index)
-            bgr, png, boxes = augment.affine(bgr, png, boxes, lb.scale, lb.shift, self.imgsz)
+            bgr, png, boxes, _ = letterboxed(*self._raw(index), (self.imgsz[0], self.imgsz[1]))
         else:
             rng = np.random.default_rng([self.seed, epoch, index])
             if cfg.mosaic and rng.random() < cfg.mosaic:

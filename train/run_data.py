@@ -30,6 +30,11 @@ from fusion_train.distributed import Dist
 from fusion_data.dataset.reader import Dataset, SampleRow
 from fusion_data.errors import FusionError, StateError
 
+#: The build settings a model's input depends on, recorded in its checkpoints so that ``fusion detect`` makes
+#: the same XYZ images from a recording.
+PREPROCESS_KEYS = ("accumulate_ms", "k", "method", "gamma", "kernel", "kd_cap", "kr_mode", "sign", "deskew",
+                   "pose_mode")
+
 
 @dataclass
 class RunData:
@@ -60,8 +65,10 @@ class RunData:
     def identity(self) -> dict:
         """What a checkpoint records about the dataset (a resumed run must find the same fingerprint)."""
         whole = self.ds.identity()
+        build = self.ds.meta.get("build") or {}
         return {"path": whole["path"], "fingerprint": str(whole["fingerprint"] or ""), "classes": whole["classes"],
-                "channels": whole["channels"], "image_size": whole["image_size"]}
+                "channels": whole["channels"], "image_size": whole["image_size"],
+                "build": {key: build.get(key) for key in PREPROCESS_KEYS if key in build}}
 
     def normalization(self, modality: Modality) -> Normalization:
         """The XYZ scales of the training split (none for an RGB model)."""

@@ -7,7 +7,7 @@ stretch before it, for its first frames' scans). Scans and poses are decoded
 into the :class:`~fusion_data.dataset.sync.FrameSync`; a camera frame whose
 wait is over goes to ``on_frame`` with the sync; messages of any ``extra``
 topic go to their handler as they come (``fusion detect`` takes the
-detector's velocity and IMU this way).
+detector's poses, velocity and IMU and the target's true pose this way).
 """
 
 from __future__ import annotations
@@ -60,9 +60,15 @@ class FrameLoop:
         return start, stop
 
     def _take(self, msg: RawMessage) -> bool:
-        """Put a message where it belongs; False for a scan that does not decode (counted) or an extra one."""
+        """Put a message where it belongs (an ``extra`` handler sees it first, even on the sync's own topics);
+        False for a scan that does not decode (counted) and a message of an extra topic only."""
         offsets, frames = self.rig.time_offsets, self.rig.frames
         target = self.topics.target
+        handler = self.extra.get(msg.topic)
+        if handler is not None:
+            handler(msg)
+            if msg.topic not in self.topics.names:
+                return False
         if msg.topic == self.topics.lidar.topic:
             try:
                 cloud = decode_cloud(msg.msgtype, msg.data, msg.serialization)
@@ -79,9 +85,6 @@ class FrameLoop:
             for stamp, T in poses_of(self.rec.deserialize(msg), msg.msgtype, frames.world,
                                      self.cfg.labels.target_frame):
                 self.sync.add_target(stamp + offsets.pose_ns, T)
-        elif msg.topic in self.extra and msg.topic != self.topics.camera:
-            self.extra[msg.topic](msg)
-            return False
         else:
             self.sync.add_frame(msg.log_ns, msg)
         return True

@@ -1,0 +1,108 @@
+"""``fusion detect`` end to end on a small trained model: every output read back, and its bad inputs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from fusion_data.config import dump_yaml
+from fusion_data.rig import load_rig
+
+
+def _cli(*args: object) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fusion_cli.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=600)
+
+
+@pytest.fixture(scope="module")
+def detected(recording, overfit_run, tmp_path_factory) -> tuple[Path, Path, subprocess.CompletedProcess]:
+    """The overfit model on the recording its eight training samples came from."""
+    rec = recording(duration_s=3.0, seed=1).path
+    out = tmp_path_factory.mktemp("detect") / "out"
+    res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", out, "--video", out / "video.mp4")
+    return rec, out, res
+
+
+def test_detect_writes_every_output_and_they_read_back(detected):
+    rec, out, res = detected
+    assert res.returncode == 0, res.stderr
+    lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+    assert len(lines) == 30  # every camera frame of the 3 s recording at 10 Hz
+    stamps = [line["stamp_ns"] for line in lines]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    found = [line for line in lines if line["detections"]]
+    assert len(found) >= 8, "the overfit model finds the target in the frames it was trained on"
+    for line in found:
+        d = line["detections"][0]
+        x0, y0, x1, y1 = d["box"]
+        assert 0 <= x0 < x1 <= 672 and 0 <= y0 < y1 <= 376 and 0 < d["score"] <= 1 and len(d["sigma"]) == 4
+        assert line["sample_id"] == f"{line['recording']}_{line['stamp_ns']}"
+    coco = json.loads((out / "detections.coco.json").read_text())
+    assert len(coco) == sum(len(line["detections"]) for line in lines)
+    assert {c["image_id"] for c in coco} <= set(range(1, len(lines) + 1))
+    with open(out / "track.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["kind"] for r in rows} == {"predict", "update"}
+    assert all(np.isfinite([float(r[k]) for k in ("x", "y", "z", "var_x", "var_y", "var_z")]).all() for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 30 and summary["with_estimate"] >= 8
+    assert set(summary["ms_per_frame"]) == {"pc_pre", "detector", "algorithm1", "vekf"}
+    table = summary["table4"][rec.stem]
+    assert max(table["algorithm1"]["rmse"]) < 0.5 and max(table["vekf"]["rmse"]) < 0.5  # metres, world frame
+    assert "vEKF RMSE x/y/z" in res.stdout
+    video = cv2.VideoCapture(str(out / "video.mp4"))
+    assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == sum(1 for x in lines if not x["skip"])
+    ok, frame = video.read()
+    assert ok and frame.shape == (376, 672, 3)
+
+
+def test_positions_follow_the_target_truth(detected):
+    _, out, _ = detected
+    lines = [json.loads(line) for line in (out / "detections.jsonl").read_text().splitlines()]
+    positions = np.array([line["position"] for line in lines if line["position"] is not None])
+    assert len(positions) >= 8 and np.ptp(positions, axis=0).max() < 1.0  # a hovering target stays put
+
+
+def test_a_recording_without_velocity_still_detects(recording, overfit_run, tmp_path):
+    rec = recording(duration_s=3.0, seed=1).path
+    doc = yaml.safe_load(dump_yaml(load_rig("bit-mid40-zed2")))
+    doc["topics"]["velocity"] = "/no/velocity"
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(yaml.safe_dump(doc))
+    res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", tmp_path / "out", "--rig", rig)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("fusion: warning:") == 1 and "vEKF is off" in res.stderr
+    assert (tmp_path / "out" / "track.csv").read_text().splitlines() == [
+        "recording,stamp_ns,x,y,z,var_x,var_y,var_z,kind"]
+    lines = (tmp_path / "out" / "detections.jsonl").read_text().splitlines()
+    assert len(lines) == 30 and any(json.loads(x)["position"] for x in lines)  # Algorithm 1's own positions
+
+
+def test_a_model_the_recording_cannot_feed_is_refused(recording, overfit_run, tmp_path):
+    rec = recording(duration_s=3.0, seed=1).path
+    doc = yaml.safe_load(dump_yaml(load_rig("bit-mid40-zed2")))
+    doc["topics"]["lidar"] = "/no/lidar"
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(yaml.safe_dump(doc))
+    res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", tmp_path / "out", "--rig", rig)
+    assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
+    assert "/no/lidar" in res.stderr and str(rec) in res.stderr
+
+
+def test_a_damaged_recording_gives_what_is_before_the_damage(recording, overfit_run, tmp_path):
+    rec = recording(duration_s=3.0, seed=1).path
+    cut = tmp_path / "cut.bag"
+    data = rec.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    res = _cli("detect", cut, "--model", overfit_run[0] / "best.pt", "--out", tmp_path / "out")
+    assert res.returncode == 2 and "fusion: error:" in res.stderr
+    lines = (tmp_path / "out" / "detections.jsonl").read_text().splitlines()
+    assert 5 < len(lines) < 30 and all(json.loads(x) for x in lines)
