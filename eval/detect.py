@@ -45,10 +45,11 @@ from fusion_data.dataset.skips import Skip
 from fusion_data.dataset.stream import FrameLoop
 from fusion_data.dataset.sync import FrameSync
 from fusion_data.dataset.topics import job_topics
-from fusion_data.errors import ConfigError, InputError
+from fusion_data.errors import ConfigError, InputError, Interrupted
 from fusion_data.files import check_out_dir
 from fusion_data.ingest.recording import RawMessage, Recording, recording_name
 from fusion_data.preprocess.pipeline import FrameXYZ
+from fusion_data.processes import sigterm_raises
 from fusion_data.rig import Rig
 from fusion_data.tracking.observation import Detection, Miss, Observation, ObservationConfig, observe
 
@@ -123,9 +124,13 @@ def detect(recordings: Sequence[Path], model: Path, out: Path, rig: Rig, cfg: Bu
     cfg = (cfg or detect_config(BuildConfig(), runner)).model_copy(update={"frame_stride": opts.every})
     summary = DetectSummary(out)
     t0 = time.perf_counter()
-    with Outputs(out, runner.classes, opts.video, rig.camera.rate_hz / opts.every) as outputs:
-        for path in recordings:
-            _one(Path(path), runner, rig, cfg, size, opts, outputs, summary, progress)
+    with sigterm_raises(), Outputs(out, runner.classes, opts.video, rig.camera.rate_hz / opts.every) as outputs:
+        try:
+            for path in recordings:
+                _one(Path(path), runner, rig, cfg, size, opts, outputs, summary, progress)
+        except KeyboardInterrupt as err:
+            raise Interrupted(f"detect stopped after {summary.frames} frames: the lines of {out}/detections.jsonl "
+                              "and track.csv are whole; run it again for the rest (nothing resumes)") from err
         summary.table4 = outputs.finish(summary)
     summary.wall_s = time.perf_counter() - t0
     say(f"  {summary.frames} frames, {summary.with_detection} with a detection, {summary.with_estimate} with a "

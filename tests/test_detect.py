@@ -106,3 +106,33 @@ def test_a_damaged_recording_gives_what_is_before_the_damage(recording, overfit_
     assert res.returncode == 2 and "fusion: error:" in res.stderr
     lines = (tmp_path / "out" / "detections.jsonl").read_text().splitlines()
     assert 5 < len(lines) < 30 and all(json.loads(x) for x in lines)
+
+
+@pytest.mark.parametrize("how", ["ctrl-c", "sigterm"])
+def test_a_stopped_detect_leaves_whole_lines(recording, overfit_run, tmp_path, how):
+    import os
+    import signal
+    import time
+
+    rec = recording(duration_s=6.0, seed=4).path
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "fusion_cli.cli", "detect", rec, "--model",
+                             overfit_run[0] / "best.pt", "--out", out, "--batch", "1"],
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    jsonl = out / "detections.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None and (
+            not jsonl.exists() or jsonl.read_text().count("\n") < 5):
+        time.sleep(0.05)
+    assert proc.poll() is None, "detect ended before it could be stopped"
+    if how == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "fusion: interrupted: detect stopped after" in stderr
+    text = jsonl.read_text()
+    assert text.endswith("\n") and all(json.loads(line) for line in text.splitlines())
+    rows = (out / "track.csv").read_text()
+    assert rows.endswith("\n") and all(len(r.split(",")) == 9 for r in rows.splitlines())
