@@ -401,6 +401,9 @@ def detect(
         "static", "--motion", help="The vEKF's target: static (the paper) or moving at a constant velocity."),
     video: Path | None = typer.Option(None, "--video", help="Also write the camera with boxes and the estimate "
                                       "(mp4).", show_default="none"),
+    mcap: Path | None = typer.Option(None, "--mcap", help="Also write the run as a Foxglove recording (.mcap): the "
+                                     "camera with boxes, the LiDAR cloud, the estimate, the truth and the track.",
+                                     show_default="none"),
 ) -> None:
     """Run a trained model on recordings: detections per camera frame, the target's 3D position by Algorithm 1,
     its track by the vEKF, and Table IV where the recording has the target's true pose."""
@@ -412,11 +415,13 @@ def detect(
 
     if video is not None:
         check_out_file(video, "video file")
-    options = DetectOptions(conf=conf, every=every, batch=batch, motion=motion, video=video)
+    if mcap is not None:
+        check_out_file(mcap, "MCAP file")
+    options = DetectOptions(conf=conf, every=every, batch=batch, motion=motion, video=video, mcap=mcap)
     summary = run(recordings, model, out, load_rig(rig), None, options, device=device, progress=_settings.progress,
                   say=_say)
     _say(f"wrote {summary.out}: detections.jsonl, track.csv, detections.coco.json, summary.json"
-         + (f", {video}" if video else ""))
+         + (f", {video}" if video else "") + (f", {mcap}" if mcap else ""))
     for name, table in (summary.table4 or {}).items():
         for key, label in (("vekf", "vEKF"), ("algorithm1", "Algorithm 1")):
             if key in table:

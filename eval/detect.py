@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fusion_eval.detect_mcap import McapOutput
 from fusion_eval.detect_outputs import Outputs
 from fusion_eval.detect_track import Streams, Tracker
 from fusion_eval.runner import Runner, load_runner
@@ -68,6 +69,7 @@ class DetectOptions:
     target_class: int = 0  # the class whose best box feeds Algorithm 1
     motion: str = "static"  # the vEKF's target model: static (the paper) or constant_velocity
     video: Path | None = None
+    mcap: Path | None = None  # the run as a Foxglove recording
     observation: ObservationConfig = field(default_factory=ObservationConfig)
 
 
@@ -124,15 +126,18 @@ def detect(recordings: Sequence[Path], model: Path, out: Path, rig: Rig, cfg: Bu
     cfg = (cfg or detect_config(BuildConfig(), runner)).model_copy(update={"frame_stride": opts.every})
     summary = DetectSummary(out)
     t0 = time.perf_counter()
-    with sigterm_raises(), Outputs(out, runner.classes, opts.video, rig.camera.rate_hz / opts.every) as outputs:
+    mcap = None if opts.mcap is None else McapOutput(opts.mcap, fit_camera(rig.camera, *size).camera, rig.frames,
+                                                     rig.extrinsics.T_cam_lidar.matrix())
+    with sigterm_raises(), Outputs(out, runner.classes, opts.video, rig.camera.rate_hz / opts.every,
+                                   mcap) as outputs:
         try:
             for path in recordings:
                 _one(Path(path), runner, rig, cfg, size, opts, outputs, summary, progress)
         except KeyboardInterrupt as err:
             raise Interrupted(f"detect stopped after {summary.frames} frames: the lines of {out}/detections.jsonl "
                               "and track.csv are whole; run it again for the rest (nothing resumes)") from err
+        summary.wall_s = time.perf_counter() - t0
         summary.table4 = outputs.finish(summary)
-    summary.wall_s = time.perf_counter() - t0
     say(f"  {summary.frames} frames, {summary.with_detection} with a detection, {summary.with_estimate} with a "
         f"position estimate, {summary.fps:.1f} frames/s")
     return summary
@@ -256,14 +261,18 @@ class _FrameHandler:
                           self.opts.observation, T_S_Sj=T_S_Sj)
         self.summary.seconds["algorithm1"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        world = self.tracker.frame(frame.stamp_ns, obs if isinstance(obs, Observation) else None,
-                                   frame.T_world_lidar)
+        est = self.tracker.frame(frame.stamp_ns, obs if isinstance(obs, Observation) else None,
+                                 frame.T_world_lidar)
         self.summary.seconds["vekf"] += time.perf_counter() - t0
         self.summary.frames += 1
         self.summary.with_detection += bool(len(det))
         self.summary.with_estimate += isinstance(obs, Observation)
-        self.outputs.frame(self.name, frame.stamp_ns, sample_id(self.name, frame.stamp_ns), det, world, None,
+        self.outputs.frame(self.name, frame.stamp_ns, sample_id(self.name, frame.stamp_ns), det, est, None,
                            obs.reason if isinstance(obs, Miss) else None, frame.bgr, frame.xyz)
+        if self.outputs.mcap is not None:
+            self.outputs.mcap.frame(frame.stamp_ns, frame.bgr, det, self.runner.classes, frame.xyz.cloud.points,
+                                    frame.T_world_lidar, est.world, est.truth,
+                                    T_world_cloud=frame.xyz.cloud.T_world_lidar)
 
 
 def _strides(det: np.ndarray, anchors: list[list[float]]) -> np.ndarray:

@@ -4,7 +4,9 @@
   sample id a dataset of the same recording would give the frame, the boxes
   (pixels, edge coordinates: the image spans 0..W), score, class, the
   Gaussian sigmas (x, y in image pixels; w, h as the network gives them), the
-  world position of the target when there is one, why a frame was skipped
+  target's world position (``position``: the vEKF's, or without it
+  Algorithm 1's), Algorithm 1's own (``algorithm1``) and the truth where the
+  recording has it (``truth``), why a frame was skipped
   (``skip``: no XYZ image, as a build would skip it) and why its box gave no
   position (``miss``);
 - ``track.csv``: the vEKF's estimate of the target in the world frame over
@@ -15,7 +17,9 @@
 - ``summary.json`` (at the end): frames, time per stage, frames per second,
   and Table IV where the recording has the target's true pose;
 - ``--video FILE.mp4``: the camera with the boxes, their sigmas and the
-  estimated position, the XYZ image as an inset.
+  estimated position, the XYZ image as an inset;
+- ``--mcap FILE.mcap`` (:mod:`fusion_eval.detect_mcap`): the run as a
+  recording Foxglove opens: image, boxes, cloud, estimate, truth, track, TF.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ from fusion_data.preprocess.pipeline import FrameXYZ
 
 if TYPE_CHECKING:
     from fusion_eval.detect import DetectSummary
+    from fusion_eval.detect_mcap import McapOutput
+    from fusion_eval.detect_track import Estimate
 
 TRACK_COLUMNS = ("recording", "stamp_ns", "x", "y", "z", "var_x", "var_y", "var_z", "kind")
 #: The XYZ inset's share of the video frame's width.
@@ -43,8 +49,9 @@ INSET = 0.3
 class Outputs:
     """The open output files of one run (a context manager: everything is closed, whole, on any exit)."""
 
-    def __init__(self, out: Path, classes: list[str], video: Path | None, fps: float) -> None:
-        self.out, self.classes, self.video_path, self.fps = out, classes, video, fps
+    def __init__(self, out: Path, classes: list[str], video: Path | None, fps: float,
+                 mcap: McapOutput | None = None) -> None:
+        self.out, self.classes, self.video_path, self.fps, self.mcap = out, classes, video, fps, mcap
         self.lines = 0
         self.coco: list[dict[str, Any]] = []
         self.tables: dict[str, dict] = {}
@@ -63,6 +70,8 @@ class Outputs:
             raise fs_error(self.out, err, "cannot write the detect outputs") from err
         self._track = csv.writer(self._csv, lineterminator="\n")
         self._track.writerow(TRACK_COLUMNS)
+        if self.mcap is not None:
+            self.mcap.__enter__()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -71,19 +80,22 @@ class Outputs:
                 f.close()
         if self._video is not None:
             self._video.release()
+        if self.mcap is not None:
+            self.mcap.__exit__(*exc)
 
-    def frame(self, recording: str, stamp_ns: int, sid: str, det: np.ndarray, world: np.ndarray | None,
+    def frame(self, recording: str, stamp_ns: int, sid: str, det: np.ndarray, est: Estimate | None,
               skip: str | None, miss: str | None = None, bgr: np.ndarray | None = None,
               xyz: FrameXYZ | None = None) -> None:
-        """One camera frame's line (and its video frame): ``skip``, why the frame was not run (no XYZ);
-        ``miss``, why Algorithm 1 found no position for its box."""
+        """One camera frame's line (and its video frame): its positions (``est``), ``skip``, why the frame was
+        not run (no XYZ), ``miss``, why Algorithm 1 found no position for its box."""
         self.lines += 1
         boxes = [{"box": [round(v, 2) for v in d[:4]], "score": round(d[4], 4), "class": int(d[5]),
                   "class_name": self.classes[int(d[5])] if int(d[5]) < len(self.classes) else str(int(d[5])),
                   "sigma": [round(v, 4) for v in d[6:10]]} for d in det.tolist()]
+        world = None if est is None else est.world
         line = {"recording": recording, "stamp_ns": int(stamp_ns), "sample_id": sid, "detections": boxes,
-                "position": None if world is None else [round(float(v), 4) for v in world], "skip": skip,
-                "miss": miss}
+                "position": _xyz(world), "algorithm1": _xyz(None if est is None else est.raw),
+                "truth": _xyz(None if est is None else est.truth), "skip": skip, "miss": miss}
         self._write(self._jsonl, json.dumps(line) + "\n")
         for b in boxes:
             x0, y0, x1, y1 = b["box"]
@@ -99,6 +111,8 @@ class Outputs:
         self._track.writerow(row)
         if self._csv is not None:
             self._csv.flush()
+        if self.mcap is not None:
+            self.mcap.track(stamp_ns, position, variance, kind, recording)
 
     def finish(self, summary: DetectSummary) -> dict | None:
         """Write the COCO results and summary.json; Table IV of every recording that has the target's truth."""
@@ -106,6 +120,7 @@ class Outputs:
         doc = {"frames": summary.frames, "with_detection": summary.with_detection,
                "with_estimate": summary.with_estimate,
                "estimate_fraction": summary.with_estimate / max(summary.frames, 1),
+               "wall_s": summary.wall_s, "frames_per_s": summary.fps,
                "seconds": summary.seconds, "ms_per_frame": {k: 1000 * v / max(summary.frames, 1)
                                                             for k, v in summary.seconds.items()},
                "skipped": summary.skipped, "damage": self.damage, "table4": self.tables or None}
@@ -143,6 +158,10 @@ class Outputs:
             if not self._video.isOpened():
                 raise InputError(f"{self.video_path}: OpenCV cannot write an mp4v video there")
         self._video.write(img)
+
+
+def _xyz(p: np.ndarray | None) -> list[float] | None:
+    return None if p is None else [round(float(v), 4) for v in p]
 
 
 def _inset(img: np.ndarray, xyz: FrameXYZ) -> None:

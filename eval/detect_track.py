@@ -19,6 +19,7 @@ import bisect
 import warnings
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from fusion_eval.detect_outputs import Outputs
@@ -105,6 +106,15 @@ class Streams:
             series.add(stamp + offset, T)
 
 
+class Estimate(NamedTuple):
+    """A frame's positions in the world frame: the one to report (the vEKF's, or without it Algorithm 1's),
+    Algorithm 1's own, and the target's truth; None where there is none."""
+
+    world: np.ndarray | None
+    raw: np.ndarray | None
+    truth: np.ndarray | None
+
+
 class Tracker:
     """The vEKF over one recording: predictions through the twists, an update per Algorithm 1 estimate."""
 
@@ -118,19 +128,20 @@ class Tracker:
                           "Algorithm 1's positions are written, the vEKF is off", stacklevel=3)
         self.errors: dict[str, list[np.ndarray]] = {"vekf": [], "algorithm1": []}
 
-    def frame(self, t: int, obs: Observation | None, T_world_lidar: np.ndarray) -> np.ndarray | None:
-        """The frame at ``t``: predictions up to it, the update with ``obs``; the world position to report
-        (the vEKF's, or without it Algorithm 1's), None when there is none yet."""
+    def frame(self, t: int, obs: Observation | None, T_world_lidar: np.ndarray) -> Estimate:
+        """The frame at ``t``: predictions up to it, the update with ``obs``; its positions."""
         raw = None if obs is None else T_world_lidar[:3, :3] @ obs.position + T_world_lidar[:3, 3]
+        truth = self._truth(t)
         if raw is not None:
             self._error("algorithm1", t, raw)
         if not self.enabled:
-            return raw
+            return Estimate(raw, raw, truth)
         self._predict_until(t)
         if obs is None:
-            return self._row(t, T_world_lidar, "predict") if self.ekf.initialized else None
+            world = self._row(t, T_world_lidar, "predict") if self.ekf.initialized else None
+            return Estimate(world, None, truth)
         self.ekf.update(t, obs.position, obs.covariance)
-        return self._row(t, T_world_lidar, "update")
+        return Estimate(self._row(t, T_world_lidar, "update"), raw, truth)
 
     def finish(self) -> None:
         """Table IV of this recording into the outputs, where the truth was known."""
@@ -160,10 +171,15 @@ class Tracker:
         self._error("vekf", t, p)
         return p
 
+    def _truth(self, t: int) -> np.ndarray | None:
+        """The target's true world position at ``t`` (None without a truth topic or a sample near ``t``)."""
+        T = self.streams.targets.nearest(t, TRUTH_TOLERANCE_NS) if self.streams.truth else None
+        return None if T is None else T[:3, 3]
+
     def _error(self, key: str, t: int, p: np.ndarray) -> None:
-        truth = self.streams.targets.nearest(t, TRUTH_TOLERANCE_NS) if self.streams.truth else None
+        truth = self._truth(t)
         if truth is not None:
-            self.errors[key].append(p - truth[:3, 3])
+            self.errors[key].append(p - truth)
 
 
 def _stats(errors: list[np.ndarray]) -> dict:

@@ -8,8 +8,11 @@ Stages, each a line on the terminal with its time:
 3. train the fused, vision-only and LiDAR-only models the same way (on a CPU
    in parallel processes, ``fusion_train.pool``);
 4. evaluate the three on the test split: Table III;
-5. write the report folder: README.md with the table and every setting,
-   precision-recall curves, the dataset's preview mosaic, example detections.
+5. track the target with the fused model on four flights like the paper's
+   (``fusion detect``: Algorithm 1 and the vEKF): Table IV;
+6. write the report folder: README.md with the tables and every setting,
+   precision-recall curves, the dataset's preview mosaic, example detections,
+   the Table IV flights' plots.
 
 A stage whose output is complete is not redone, so a stopped demo continues
 where it stopped; Ctrl-C or SIGTERM raises Interrupted saying what was kept.
@@ -30,7 +33,7 @@ from typing import ParamSpec, Protocol, TypeVar
 
 from fusion_pipeline.preset import DemoPreset
 from fusion_pipeline.report import write_report
-from fusion_pipeline.stages import build, evaluate, synthesise, train
+from fusion_pipeline.stages import build, evaluate, synthesise, track, train
 from fusion_train.pool import Say, sigterm_raises
 from pydantic import ValidationError
 
@@ -52,8 +55,10 @@ BUILD = Stage("build", "build the dataset", "the recordings are kept")
 TRAIN = Stage("train", "train fused, vision-only and LiDAR-only models",
               "finished stages and each model's last epoch are kept")
 EVALUATE = Stage("evaluate", "evaluate on the test split", "finished stages and each finished evaluation are kept")
+TRACK = Stage("track", "track the target with the fused model (Table IV)",
+              "finished stages and each finished flight are kept")
 REPORT = Stage("report", "write the report", "finished stages are kept")
-STAGES = (SYNTHESISE, BUILD, TRAIN, EVALUATE, REPORT)
+STAGES = (SYNTHESISE, BUILD, TRAIN, EVALUATE, TRACK, REPORT)
 
 
 @dataclass
@@ -118,7 +123,9 @@ def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress:
             built = clock.run(BUILD, build, out / "dataset", preset, synthesised.recordings, progress)
             trained = clock.run(TRAIN, train, out / "runs", built.path, preset, device, progress, say)
             evaluated = clock.run(EVALUATE, evaluate, out / "eval", built.path, trained.runs, device, progress)
-            report = clock.run(REPORT, write_report, out, built.path, preset, evaluated.results, dict(clock.seconds))
+            tracked = clock.run(TRACK, track, out / "table4", trained.runs["fused"] / "best.pt", preset, progress)
+            report = clock.run(REPORT, write_report, out, built.path, preset, evaluated.results, dict(clock.seconds),
+                               tracked)
     except (KeyboardInterrupt, Interrupted) as err:
         raise clock.stopped() from err
     return DemoSummary(out, report.table_markdown, clock.seconds, time.perf_counter() - t_all)

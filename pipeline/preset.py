@@ -50,6 +50,8 @@ class DemoPreset(StrictModel):
     augment: dict[str, float | str] = Field(default_factory=dict, description="Augmentations that differ from the "
                                       "training config's defaults.")
     layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
+    track_seconds: float = Field(12.0, gt=0, description="Length of each of Table IV's four flights, which "
+                                 "fusion detect runs with the fused model.")
     seed: int = Field(0, ge=0, le=MAX_SEED, description="Draws the world (every recording's seed) and the "
                       "training seed; 0 is the run the README shows.")
 

@@ -22,6 +22,7 @@ from fusion_data.subsets import SUBSETS, Subset
 
 if TYPE_CHECKING:
     from fusion_eval.results import EvalResults
+    from fusion_pipeline.stages import Tracked
 
 #: The paper's Table III, mAP-50 (%) per row of ``fusion_eval.rows.ROWS`` (one fused column: smooth / gamma 0.1).
 PAPER_TABLE3 = {"vision-only": (84.64, 94.29, 39.61, 80.66, 76.09), "LiDAR-only": (98.68, 98.74, 99.00, 98.76, 89.60),
@@ -50,9 +51,9 @@ def paper_table_markdown() -> str:
 
 
 def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[str, EvalResults],
-                 stage_seconds: Mapping[str, float]) -> Report:
+                 stage_seconds: Mapping[str, float], tracked: Tracked | None = None) -> Report:
     """Write table.md, .csv and .tex, preview.png and README.md into ``out``: ``results`` by modality, in the
-    order of the figures; ``stage_seconds`` are the times of the stages before this one."""
+    order of the figures; ``stage_seconds`` are the times of the stages before this one; ``tracked``, Table IV."""
     from fusion_eval.table import table, to_csv, to_latex, to_markdown
 
     from fusion_data.dataset.inspect import preview
@@ -67,7 +68,7 @@ def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[
     _write(out / "table.tex", to_latex(*parts) + "\n")
     preview(ds, out / "preview.png")
     lines = [f"# fusion demo ({preset.name})", "", _table_caption(parts.intervals is not None), "", md, "",
-             "The paper's Table III:", "", paper_table_markdown(), "",
+             "The paper's Table III:", "", paper_table_markdown(), "", *_table4(out, tracked),
              "## Settings", "", *_settings(preset, counts), "", "## Time per stage", ""]
     lines += [f"- {name}: {sec:.0f} s" for name, sec in stage_seconds.items()]
     lines += ["", "## Figures", "", "![dataset preview](preview.png)", ""]
@@ -75,6 +76,20 @@ def write_report(out: Path, dataset: Path, preset: DemoPreset, results: Mapping[
         lines += _figures(out, modality)
     _write(out / "README.md", "\n".join(lines))
     return Report(out / "README.md", md)
+
+
+def _table4(out: Path, tracked: Tracked | None) -> list[str]:
+    """The Table IV section: the table, what the paper reports, a plot per flight."""
+    if tracked is None:
+        return []
+    from fusion_pipeline.table4 import markdown
+
+    plots = [f"![{r.flight}]({(tracked.folder / f'{r.flight}.png').relative_to(out)})" for r in tracked.rows]
+    return ["## Table IV: the target's position", "",
+            "The fused model through `fusion detect` on four synthetic flights like the paper's (Algorithm 1 and the "
+            "vEKF with the paper's static target; errors in the world frame against the target's motion-capture "
+            "pose). The paper reports the vEKF for the two circles only.", "", markdown(tracked.rows), "",
+            *plots, ""]
 
 
 def _table_caption(intervals: bool) -> str:

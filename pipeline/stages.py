@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from fusion_pipeline.plan import PlannedRecording, recording_plan
 from fusion_pipeline.preset import DemoPreset, train_settings
+from fusion_pipeline.table4 import Table4Row
 from fusion_train.config import Modality
 from fusion_train.pool import JobResult, Say, TrainJob, train_jobs
 
@@ -85,6 +86,28 @@ class Evaluated:
 
     def describe(self) -> str:
         return f"{len(self.results)} models on the test split: {self.folder}"
+
+
+@dataclass(frozen=True)
+class Tracked:
+    """Table IV: the fused model's target positions on the four flights."""
+
+    folder: Path
+    rows: tuple[Table4Row, ...]
+
+    def describe(self) -> str:
+        cells = ", ".join(f"{r.flight} {r.cells()[2]}" for r in self.rows)
+        return f"vEKF RMSE x / y / z (m): {cells}"
+
+
+def track(folder: Path, model: Path, preset: DemoPreset, progress: bool = False) -> Tracked:
+    """Table IV of ``model`` on flights of the preset's length, with the paper's static-target vEKF."""
+    from fusion_pipeline.preset import SEED_STRIDE
+    from fusion_pipeline.table4 import TABLE4_SEED, table4
+
+    rows = table4(model, folder, preset.track_seconds, TABLE4_SEED + SEED_STRIDE * preset.seed, ("static",),
+                  progress)
+    return Tracked(folder, tuple(rows))
 
 
 def synthesise(folder: Path, preset: DemoPreset, progress: bool = False) -> Synthesised:

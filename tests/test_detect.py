@@ -27,7 +27,8 @@ def detected(recording, overfit_run, tmp_path_factory) -> tuple[Path, Path, subp
     """The overfit model on the recording its eight training samples came from."""
     rec = recording(duration_s=3.0, seed=1).path
     out = tmp_path_factory.mktemp("detect") / "out"
-    res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", out, "--video", out / "video.mp4")
+    res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", out, "--video", out / "video.mp4",
+               "--mcap", out / "run.mcap")
     return rec, out, res
 
 
@@ -62,6 +63,14 @@ def test_detect_writes_every_output_and_they_read_back(detected):
     assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == sum(1 for x in lines if not x["skip"])
     ok, frame = video.read()
     assert ok and frame.shape == (376, 672, 3)
+    from mcap.reader import make_reader
+
+    with open(out / "run.mcap", "rb") as f:
+        counts: dict[str, int] = {}
+        for _, channel, _ in make_reader(f).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts["/camera/image/compressed"] == sum(1 for x in lines if not x["skip"])
+    assert counts["/target/track"] == len(rows)
 
 
 def test_positions_follow_the_target_truth(detected):

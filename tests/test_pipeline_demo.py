@@ -82,8 +82,9 @@ def test_quick_demo_stopped_in_training_leaves_no_process_and_continues_to_table
 def _check_quick_demo(out: Path, r: subprocess.CompletedProcess) -> None:
     """The stages, the printed table, the report folder and the per-model results of a finished quick demo;
     a second run redoes nothing and a demo of another size into the folder is refused."""
-    for n, stage in enumerate(("synthesise", "build", "train", "evaluate", "write the report"), 1):
-        assert f"[{n}/5] {stage}" in r.stdout
+    for n, stage in enumerate(("synthesise", "build", "train", "evaluate", "track the target", "write the report"),
+                              1):
+        assert f"[{n}/6] {stage}" in r.stdout
     table = r.stdout.split("Table III (mAP-50, %):")[1].strip().splitlines()
     assert table[0] == "| test subset | vision-only | LiDAR-only | fused (gamma=0.1) |"
     assert [line.split("|")[1].strip() for line in table[2:7]] == ["GL", "LL", "CD", "SUM", "GL-D+SUM"]
@@ -92,6 +93,10 @@ def _check_quick_demo(out: Path, r: subprocess.CompletedProcess) -> None:
     assert "| GL-D+SUM |" in readme and "## Settings" in readme and "## Time per stage" in readme
     assert (out / "preview.png").is_file() and (out / "table.tex").is_file()
     assert all(f"(eval/fused/examples/{s}_best_" in readme for s in ("GL", "LL", "CD", "GL-D"))
+    assert "## Table IV" in readme and all(f"(table4/{f}.png)" in readme for f in ("LF-GL", "SF-LL", "CF-GL", "CF-CD"))
+    for flight in ("LF-GL", "SF-LL", "CF-GL", "CF-CD"):
+        summary = json.loads((out / "table4" / f"{flight}-static" / "summary.json").read_text())
+        assert summary["frames"] >= 15
     for modality in ("rgb", "xyz", "fused"):
         results = json.loads((out / "eval" / modality / "results.json").read_text())
         assert results["model"]["modality"] == modality and results["dataset"]["split"] == "test"
@@ -129,8 +134,8 @@ def test_a_stop_in_a_stage_says_what_was_kept_and_how_to_continue(tmp_path: Path
     assert str(caught.value) == (f"stopped in stage 3 (train): finished stages and each model's last epoch are "
                                  f"kept in {tmp_path / 'out'}; run the same command again to continue")
     assert isinstance(caught.value.__cause__, KeyboardInterrupt)
-    assert lines == ["[1/5] synthesise recordings ...", "      made it (0 s)", "[2/5] build the dataset ...",
-                     "      made it (0 s)", "[3/5] train fused, vision-only and LiDAR-only models ..."]
+    assert lines == ["[1/6] synthesise recordings ...", "      made it (0 s)", "[2/6] build the dataset ...",
+                     "      made it (0 s)", "[3/6] train fused, vision-only and LiDAR-only models ..."]
 
 
 def test_claim_folder_notes_the_preset_and_refuses_another(tmp_path: Path) -> None:

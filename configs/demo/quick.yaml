@@ -14,3 +14,4 @@ method: discretized
 gamma: 0.1
 augment: {hflip: 0.0, scale: 0.0, translate: 0.0, hue: 0.0, saturation: 1.0, exposure: 1.0}
 layouts: [field]
+track_seconds: 2.0  # each of Table IV's four flights
