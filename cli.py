@@ -652,6 +652,28 @@ def bench_train(
                                     amp, say=_say), as_json)
 
 
+@bench.command("runtime")
+def bench_runtime(
+    repeats: int = typer.Option(20, "--repeats", min=1, help="Timed runs per stage (medians are reported); a row "
+                                "stops earlier after --budget seconds of runs."),
+    models: str = typer.Option("nano,full", "--models", help="Model presets, comma separated."),
+    backends: str = typer.Option("fp32,bf16,onnx", "--backends", help="Detector backends, comma separated: fp32 "
+                                 "(PyTorch), bf16 (PyTorch autocast), onnx (ONNX Runtime)."),
+    imgsz: str = typer.Option("512", "--imgsz", help="Network input: N or WxH (the paper's 512x512)."),
+    k: int = typer.Option(40, "--k", min=1, help="Scans accumulated per frame."),
+    budget: float = typer.Option(5.0, "--budget", min=0.0, help="Seconds of runs after which a row stops (at least "
+                                 "3 runs, 1 where one run alone takes longer)."),
+    seed: int = typer.Option(0, "--seed", help="Synthetic world seed."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """The paper's Table I complete on this machine: pc_pre, the detector per backend, Algorithm 1 and the vEKF, and
+    the whole chain per frame in frames/s, with the threads a run gets (torch's default)."""
+    from fusion_eval.runtime_benchmark import runtime_report
+
+    _print_report(runtime_report(repeats, _names(models), seed, _imgsz(imgsz), k, budget, _names(backends),
+                                 say=None if as_json else _say), as_json)
+
+
 @bench.command("eval")
 def bench_eval(
     images: int = typer.Option(5000, "--images", min=1, help="Synthetic images."),
