@@ -16,14 +16,16 @@ ALL_LAYOUTS = ["field", "street", "forest", "hangar"]
 EARLIER = {
     "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.5}, "k": 10, "model": "nano",
               "imgsz": [128, 96], "epochs": 3, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 3,
-              "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ["field"]},
+              "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ["field"],
+              "track_seconds": 2.0},
     "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
                 "imgsz": [320, 192], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
                 "method": "discretized", "gamma": 0.1,
-                "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"}, "layouts": ALL_LAYOUTS},
+                "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"}, "layouts": ALL_LAYOUTS,
+                "track_seconds": 12.0},
     "full": {"name": "full", "seconds": {"train": 120.0, "val": 30.0, "test": 40.0}, "k": 40, "model": "full",
              "imgsz": [512, 512], "epochs": 100, "batch": 16, "lr": 0.001, "optimizer": "sgd", "val_every": 1,
-             "method": "discretized", "gamma": 0.1, "augment": {}, "layouts": ALL_LAYOUTS},
+             "method": "discretized", "gamma": 0.1, "augment": {}, "layouts": ALL_LAYOUTS, "track_seconds": 12.0},
 }
 
 
