@@ -405,8 +405,7 @@ def detect(
                                      "camera with boxes, the LiDAR cloud, the estimate, the truth and the track.",
                                      show_default="none"),
 ) -> None:
-    """Run a trained model on recordings: detections per camera frame, the target's 3D position by Algorithm 1,
-    its track by the vEKF, and Table IV where the recording has the target's true pose."""
+    """Run a trained model on recordings: detections, the target's 3D position and track, Table IV."""
     from fusion_eval.detect import DetectOptions
     from fusion_eval.detect import detect as run
 
@@ -504,8 +503,7 @@ def rig_init(
                                  "(TODOs in their place)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing rig file."),
 ) -> None:
-    """Draft a rig from a recording: topics by type, the camera from CameraInfo, extrinsics from TF, the LiDAR's
-    kind, field of view and rate from its points; what it cannot decide is a TODO line."""
+    """Draft a rig from a recording (topics, CameraInfo, TF, the LiDAR from its points); TODO lines for the rest."""
     from fusion_data.errors import StateError
     from fusion_data.files import atomic_write, check_out_file, fs_error
     from fusion_data.rig_draft import draft_rig
@@ -531,8 +529,7 @@ def rig_check(
     overlay: Path | None = typer.Option(None, "--overlay", help="PNG of one frame with the LiDAR drawn on it, "
                                         "coloured by range.", show_default="none"),
 ) -> None:
-    """Compare a rig with a recording (CameraInfo, image size, frame ids, topic types, rates, field of view) and
-    draw the LiDAR on one frame; exits 1 when the rig disagrees with the recording."""
+    """Compare a rig with a recording and draw the LiDAR on one frame; exit 1 when they disagree."""
     from fusion_data.rig import load_rig
     from fusion_data.rig_check import check_rig
 
@@ -666,8 +663,7 @@ def bench_runtime(
     seed: int = typer.Option(0, "--seed", help="Synthetic world seed."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
-    """The paper's Table I complete on this machine: pc_pre, the detector per backend, Algorithm 1 and the vEKF, and
-    the whole chain per frame in frames/s, with the threads a run gets (torch's default)."""
+    """The paper's Table I complete: pc_pre, the detector per backend, Algorithm 1, the vEKF, the whole chain."""
     from fusion_eval.runtime_benchmark import runtime_report
 
     _print_report(runtime_report(repeats, _names(models), seed, _imgsz(imgsz), k, budget, _names(backends),
