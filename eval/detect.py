@@ -78,12 +78,10 @@ class Frame:
     """A camera frame ready for the network: its time, the fitted image, its XYZ and the poses Algorithm 1
     needs (T_world_lidar at the frame and at the cloud's newest scan)."""
 
-    recording: str
     stamp_ns: int
     bgr: np.ndarray
     xyz: FrameXYZ
     T_world_lidar: np.ndarray
-    skip: str | None = None
 
 
 @dataclass
@@ -115,13 +113,12 @@ def detect(recordings: Sequence[Path], model: Path, out: Path, rig: Rig, cfg: Bu
     them, else the build's defaults).
 
     Raises:
-        InputError: a recording or topic is missing, the model cannot feed on what the rig records.
+        InputError: a recording or topic is missing (every model needs the LiDAR: Algorithm 1 reads its cloud).
         StateError: ``out`` is a file.
         Interrupted: Ctrl-C or SIGTERM (the lines written so far are whole).
     """
     out = check_out_dir(Path(out), "detect folder")
     runner = load_runner(model, device)
-    _check_model(runner, rig)
     size = _model_size(runner, rig)
     cfg = (cfg or detect_config(BuildConfig(), runner)).model_copy(update={"frame_stride": opts.every})
     summary = DetectSummary(out)
@@ -141,13 +138,6 @@ def detect(recordings: Sequence[Path], model: Path, out: Path, rig: Rig, cfg: Bu
     say(f"  {summary.frames} frames, {summary.with_detection} with a detection, {summary.with_estimate} with a "
         f"position estimate, {summary.fps:.1f} frames/s")
     return summary
-
-
-def _check_model(runner: Runner, rig: Rig) -> None:
-    """Refuse a model the rig cannot feed: its channels need the LiDAR (every model does: Algorithm 1)."""
-    if not rig.topics.lidar:
-        raise InputError(f"{runner.path}: a {runner.modality} model needs the LiDAR (and Algorithm 1 its cloud), "
-                         f"but the rig {rig.name!r} names no LiDAR topic")
 
 
 def _model_size(runner: Runner, rig: Rig) -> tuple[int, int]:
@@ -213,7 +203,7 @@ class _FrameHandler:
             self.summary.frames += 1
             return
         xyz, T_world_body = lidar
-        self.pending.append(Frame(self.name, t, self.fit.image(bgr), xyz, T_world_body @ self.T_body_lidar))
+        self.pending.append(Frame(t, self.fit.image(bgr), xyz, T_world_body @ self.T_body_lidar))
         if len(self.pending) >= self.opts.batch:
             self.flush()
 

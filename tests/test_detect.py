@@ -22,6 +22,15 @@ def _cli(*args: object) -> subprocess.CompletedProcess:
                           timeout=600)
 
 
+def _rig_with(folder: Path, role: str, topic: str) -> Path:
+    """The paper's rig as a file, with the topic of ``role`` changed."""
+    doc = yaml.safe_load(dump_yaml(load_rig("bit-mid40-zed2")))
+    doc["topics"][role] = topic
+    path = folder / "rig.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
 @pytest.fixture(scope="module")
 def detected(recording, overfit_run, tmp_path_factory) -> tuple[Path, Path, subprocess.CompletedProcess]:
     """The overfit model on the recording its eight training samples came from."""
@@ -82,10 +91,7 @@ def test_positions_follow_the_target_truth(detected):
 
 def test_a_recording_without_velocity_still_detects(recording, overfit_run, tmp_path):
     rec = recording(duration_s=3.0, seed=1).path
-    doc = yaml.safe_load(dump_yaml(load_rig("bit-mid40-zed2")))
-    doc["topics"]["velocity"] = "/no/velocity"
-    rig = tmp_path / "rig.yaml"
-    rig.write_text(yaml.safe_dump(doc))
+    rig = _rig_with(tmp_path, "velocity", "/no/velocity")
     res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", tmp_path / "out", "--rig", rig)
     assert res.returncode == 0, res.stderr
     assert res.stderr.count("fusion: warning:") == 1 and "vEKF is off" in res.stderr
@@ -97,10 +103,7 @@ def test_a_recording_without_velocity_still_detects(recording, overfit_run, tmp_
 
 def test_a_model_the_recording_cannot_feed_is_refused(recording, overfit_run, tmp_path):
     rec = recording(duration_s=3.0, seed=1).path
-    doc = yaml.safe_load(dump_yaml(load_rig("bit-mid40-zed2")))
-    doc["topics"]["lidar"] = "/no/lidar"
-    rig = tmp_path / "rig.yaml"
-    rig.write_text(yaml.safe_dump(doc))
+    rig = _rig_with(tmp_path, "lidar", "/no/lidar")
     res = _cli("detect", rec, "--model", overfit_run[0] / "best.pt", "--out", tmp_path / "out", "--rig", rig)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1
     assert "/no/lidar" in res.stderr and str(rec) in res.stderr

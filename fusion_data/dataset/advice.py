@@ -19,6 +19,7 @@ from fusion_data.dataset.skips import SKIP_REASONS
 from fusion_data.errors import FusionError, InputError
 from fusion_data.ingest.recording import Recording
 from fusion_data.rig import Rig
+from fusion_data.rig_draft import nice_rate, topic_rate
 
 #: Reasons counted per LiDAR scan, not per camera frame.
 SCAN_REASONS = ("lidar_decode", "duplicate_scan")
@@ -89,7 +90,6 @@ def _scan_advice(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> str:
     if measured is None:
         return f"lower --k (now {k}) or --accumulate-ms (now {cfg.accumulate_ms:g})"
     rate, total = measured
-    rate = float(round(rate)) if rate >= 10 else round(rate, 1)  # counts over a short span: 99.8 Hz is 100 Hz
     fit = max(1, min(round(rate * cfg.accumulate_ms / 1000), total))
     said = rig.lidar.scan_rate_hz
     wrong_rate = abs(rate - said) > RATE_TOLERANCE * said
@@ -103,13 +103,14 @@ def _scan_advice(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> str:
 
 
 def _scan_rate(entries: list[Entry], rig: Rig) -> tuple[float, int] | None:
-    """Scans per second and scans in all of the first recording (None when it cannot be measured)."""
+    """Scans per second (from the scans' stamps, as ``fusion rig init`` measures it, rounded as a data sheet
+    gives it) and scans in all of the first recording; None when it cannot be measured."""
     try:
         with Recording(entries[0].paths, name=entries[0].name) as rec:
             info = rec.topics.get(rig.topics.lidar)
-            t0, t1 = rec.span_ns
+            rate = topic_rate(rec, rig.topics.lidar) if info is not None else None
     except (FusionError, OSError):
         return None
-    if info is None or info.count < 2 or t1 <= t0:
+    if info is None or rate is None:
         return None
-    return info.count / ((t1 - t0) / 1e9), info.count
+    return nice_rate(rate), info.count

@@ -120,26 +120,23 @@ def check_inputs(entries: list[Entry], rig: Rig, cfg: BuildConfig) -> BuildConfi
         for e in entries:
             e.split = None
     for e in entries:  # every recording opens and has its topics before anything is written
-        _check_camera_info(e, rig, cfg)
-        if e.rig is not None:
-            fit_camera(e.rig.camera, rig.camera.width, rig.camera.height, cfg.camera_fit, f"{e.paths[0]}")
         with Recording(e.paths, name=e.name) as rec:
+            _check_camera_info(e, rec, rig, cfg)
+            if e.rig is not None:
+                fit_camera(e.rig.camera, rig.camera.width, rig.camera.height, cfg.camera_fit, f"{e.paths[0]}")
             job_topics(rec, e.rig or rig, cfg)
     return cfg
 
 
-def _check_camera_info(entry: Entry, rig: Rig, cfg: BuildConfig) -> None:
+def _check_camera_info(entry: Entry, rec: Recording, rig: Rig, cfg: BuildConfig) -> None:
     """Compare the rig's camera with the recording's first CameraInfo (when both name one): a warning when they
     disagree by more than half a pixel, or, with ``intrinsics: camera_info``, the recording's own camera
     (its entry then carries a rig with that camera)."""
     own = entry.rig or rig
     topic = own.topics.camera_info
-    if topic is None:
+    if topic is None or topic not in rec.topics:
         return
-    with Recording(entry.paths, name=entry.name) as rec:
-        if topic not in rec.topics:
-            return
-        info = first_message(rec, topic)
+    info = first_message(rec, topic)
     rectified = "rect" in own.topics.camera.lower()
     if cfg.intrinsics == "camera_info":
         entry.rig = own.model_copy(update={"camera": camera_from_info(info, rectified, f"{entry.paths[0]} {topic}")})
