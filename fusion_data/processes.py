@@ -7,6 +7,8 @@ asks the kernel to signal it when its parent dies (Linux
 a parent that stops (a failure, Ctrl-C, SIGTERM) stops its workers and waits
 until they are gone. SIGTERM is turned into the KeyboardInterrupt of Ctrl-C
 while a job runs, so both end the same way: one line saying what was kept.
+:func:`run_in_workers` runs independent calls (a build's recordings, the
+demo's synthetic flights) on every core under these rules.
 """
 
 from __future__ import annotations
@@ -16,9 +18,12 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from multiprocessing.process import BaseProcess
+from typing import TypeVar
+
+T = TypeVar("T")
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -121,3 +126,50 @@ def stop_processes(processes: Iterable[BaseProcess], grace_s: float = 0.0) -> No
         if p.is_alive():
             p.kill()
         p.join(10)
+
+
+def usable_cpus() -> int:
+    """The cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def run_in_workers(calls: Sequence[Callable[[], T]], workers: int,
+                   done: Callable[[int, T], None] = lambda i, result: None, fork: bool = True) -> list[T]:
+    """Run every call, ``workers`` at a time in worker processes; their results in the order of ``calls``.
+
+    One worker (or one call) runs them in this process. Workers are forked where the system can (they start
+    at once, with what this process imported), or spawned with ``fork=False``: a process that has run torch
+    or OpenCV thread pools must spawn, as their state does not survive a fork. They die with this process
+    (:func:`worker_start`). ``done`` sees each result as it comes, with the call's index. The first call that
+    raises, Ctrl-C or SIGTERM kills every worker and waits until they are gone, then raises here, so no
+    worker goes on writing.
+
+    Raises:
+        BrokenProcessPool: a worker ended without a result (killed outright, out of memory).
+    """
+    if workers <= 1 or len(calls) <= 1:
+        results = []
+        for i, call in enumerate(calls):
+            results.append(call())
+            done(i, results[-1])
+        return results
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    method = "fork" if fork and "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    before: set[BaseProcess] = set(multiprocessing.active_children())
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(calls)), mp_context=multiprocessing.get_context(method),
+                               initializer=worker_start, initargs=(os.getpid(),))
+    finished: dict[int, T] = {}
+    try:
+        with sigterm_raises():
+            futures = {pool.submit(call): i for i, call in enumerate(calls)}
+            for future in as_completed(futures):
+                finished[futures[future]] = future.result()
+                done(futures[future], finished[futures[future]])
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        stop_processes(set(multiprocessing.active_children()) - before)
+        raise
+    pool.shutdown()
+    return [finished[i] for i in range(len(calls))]

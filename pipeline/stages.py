@@ -25,6 +25,8 @@ from fusion_data.ingest.recording import recording_name
 if TYPE_CHECKING:
     from fusion_eval.results import EvalResults
 
+    from fusion_data.synth.config import SynthConfig
+
 #: The models of a demo: fused, vision-only and LiDAR-only (``fusion_train.config.Modality``).
 MODALITIES: tuple[Modality, ...] = ("rgb", "xyz", "fused")
 
@@ -111,23 +113,23 @@ def track(folder: Path, model: Path, preset: DemoPreset, progress: bool = False)
 
 
 def synthesise(folder: Path, preset: DemoPreset, progress: bool = False) -> Synthesised:
-    """Write the recordings of :func:`~fusion_pipeline.plan.recording_plan` that are missing into ``folder``."""
+    """Write the recordings of :func:`~fusion_pipeline.plan.recording_plan` that are missing into ``folder``,
+    one per core at a time."""
     from fusion_data.dataset.sidecar import truth_path
-    from fusion_data.synth.config import SynthConfig
-    from fusion_data.synth.recorder import synthesize
+    from fusion_data.synth.batch import synthesize_many
 
     folder.mkdir(parents=True, exist_ok=True)
-    recordings, written = [], 0
-    for planned in recording_plan(preset):
-        path = folder / f"{planned.name}.bag"
-        recordings.append(Recording(planned, path))
-        if path.exists() and truth_path(path).exists():
-            continue
-        cfg = SynthConfig(scenario=planned.subset, flight=planned.flight, seed=planned.seed,
-                          duration_s=planned.seconds, image="jpeg", world={"layout": planned.layout})
-        synthesize(cfg, path, overwrite=True, progress=progress)
-        written += 1
-    return Synthesised(folder, tuple(recordings), written)
+    recordings = [Recording(planned, folder / f"{planned.name}.bag") for planned in recording_plan(preset)]
+    missing = [r for r in recordings if not (r.path.exists() and truth_path(r.path).exists())]
+    synthesize_many([(_synth_config(r.planned), r.path) for r in missing], progress)
+    return Synthesised(folder, tuple(recordings), len(missing))
+
+
+def _synth_config(planned: PlannedRecording) -> SynthConfig:
+    from fusion_data.synth.config import SynthConfig
+
+    return SynthConfig(scenario=planned.subset, flight=planned.flight, seed=planned.seed, duration_s=planned.seconds,
+                       image="jpeg", world={"layout": planned.layout})
 
 
 def build(dataset: Path, preset: DemoPreset, recordings: Sequence[Recording], progress: bool = False) -> Built:
@@ -137,12 +139,14 @@ def build(dataset: Path, preset: DemoPreset, recordings: Sequence[Recording], pr
     from fusion_data.dataset.config import BuildConfig
     from fusion_data.dataset.manifest import Entry
     from fusion_data.dataset.reader import Dataset
+    from fusion_data.processes import usable_cpus
     from fusion_data.rig import load_rig
 
     if not (dataset / "dataset.yaml").is_file():
         entries = [Entry([r.path], r.planned.subset, r.planned.split, name=recording_name(r.path)) for r in recordings]
         cfg = BuildConfig(k=preset.k, method=preset.method, gamma=preset.gamma)
-        build_dataset(entries, load_rig("bit-mid40-zed2"), cfg, dataset, overwrite=True, progress=progress)
+        build_dataset(entries, load_rig("bit-mid40-zed2"), cfg, dataset, overwrite=True, workers=usable_cpus(),
+                      progress=progress)
     ds = Dataset(dataset)
     return Built(dataset, {s: len(ds.select(split=s)) for s in SPLITS})
 

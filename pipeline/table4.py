@@ -83,8 +83,7 @@ def table4(model: Path, out: Path, seconds: float, seed: int, motions: Sequence[
 
     rig = load_rig("bit-mid40-zed2")
     rows = []
-    for i, flight in enumerate(FLIGHTS):
-        rec = _recording(out / "recordings", flight, seconds, seed + i, progress)
+    for flight, rec in zip(FLIGHTS, _recordings(out / "recordings", seconds, seed, progress), strict=True):
         for motion in motions:
             folder = out / f"{flight.name}-{motion}"
             if not (folder / "summary.json").is_file():
@@ -102,17 +101,18 @@ def markdown(rows: Sequence[Table4Row]) -> str:
     return "\n".join(lines)
 
 
-def _recording(folder: Path, flight: Flight, seconds: float, seed: int, progress: bool) -> Path:
-    """The flight's synthetic recording (written unless it is there)."""
+def _recordings(folder: Path, seconds: float, seed: int, progress: bool) -> list[Path]:
+    """The recordings of :data:`FLIGHTS` (seeds ``seed``, ``seed + 1``, ...), written unless they are there."""
     from fusion_data.dataset.sidecar import truth_path
+    from fusion_data.synth.batch import synthesize_many
     from fusion_data.synth.config import SynthConfig
-    from fusion_data.synth.recorder import synthesize
 
-    path = folder / f"{flight.name.lower()}.bag"
-    if not (path.exists() and truth_path(path).exists()):
-        cfg = SynthConfig(scenario=flight.subset, flight=flight.pattern, seed=seed, duration_s=seconds, image="jpeg")
-        synthesize(cfg, path, overwrite=True, progress=progress)
-    return path
+    paths = [folder / f"{flight.name.lower()}.bag" for flight in FLIGHTS]
+    synthesize_many([(SynthConfig(scenario=flight.subset, flight=flight.pattern, seed=seed + i, duration_s=seconds,
+                                  image="jpeg"), path)
+                     for i, (flight, path) in enumerate(zip(FLIGHTS, paths, strict=True))
+                     if not (path.exists() and truth_path(path).exists())], progress)
+    return paths
 
 
 def _detect(rec: Path, model: Path, folder: Path, rig: Rig, motion: str, progress: bool) -> None:

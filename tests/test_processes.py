@@ -141,3 +141,34 @@ def test_a_second_signal_in_a_deferred_block_stops_at_once_and_an_ignored_one_st
         assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN  # nothing raised, nothing changed
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def _square_or_fail(x: int) -> int:
+    if x < 0:
+        raise ValueError(f"negative: {x}")
+    time.sleep(0.05 * (x % 3))  # results come back out of order
+    return x * x
+
+
+@pytest.mark.parametrize("fork", [True, False])
+def test_run_in_workers_returns_results_in_call_order_and_says_each(fork):
+    from functools import partial
+
+    from fusion_data.processes import run_in_workers
+
+    seen: list[tuple[int, int]] = []
+    calls = [partial(_square_or_fail, x) for x in range(7)]
+    assert run_in_workers(calls, 2, lambda i, r: seen.append((i, r)), fork=fork) == [x * x for x in range(7)]
+    assert sorted(seen) == [(x, x * x) for x in range(7)]
+    assert run_in_workers(calls[:1], 2) == [0] and run_in_workers(calls, 1) == [x * x for x in range(7)]
+
+
+def test_run_in_workers_raises_the_first_failure_and_leaves_no_worker():
+    from functools import partial
+
+    from fusion_data.processes import run_in_workers
+
+    before = set(multiprocessing.active_children())
+    with pytest.raises(ValueError, match="negative: -1"):
+        run_in_workers([partial(time.sleep, 30), partial(_square_or_fail, -1), partial(time.sleep, 30)], 2)
+    assert not set(multiprocessing.active_children()) - before

@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import os
-
 import torch
 from fusion_train.config import TrainConfig
 
 from fusion_data.errors import ConfigError
+from fusion_data.processes import usable_cpus as available_cpus
 
-
-def available_cpus() -> int:
-    """The cores this process may run on (its affinity mask where the OS has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+__all__ = ["auto_workers", "available_cpus", "resolve_device"]
 
 
 def auto_workers(cfg: TrainConfig, device: torch.device, world: int) -> int:
