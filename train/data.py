@@ -89,8 +89,8 @@ def estimate_xyz_scale(ds: Dataset, rows: Sequence[SampleRow], n: int = XYZ_SCAL
     picks = [rows[i] for i in np.linspace(0, len(rows) - 1, min(n, len(rows))).round().astype(int)]
     sq, count = np.zeros(3), 0
     for row in picks:
-        s = ds.load(row)
-        v = s.xyz[s.valid].astype(np.float64)
+        xyz, valid = decode_xyz(ds.read_xyz(row))  # the XYZ file only: the image is not needed
+        v = xyz[valid].astype(np.float64)
         sq += (v * v).sum(0)
         count += len(v)
     if count == 0:

@@ -145,12 +145,19 @@ class Dataset:
         Raises:
             InputError: an image is missing, truncated or damaged, or the XYZ file is no 16-bit 3-channel PNG.
         """
-        bgr = read_png(self.root / row.rgb, cv2.IMREAD_COLOR)
+        return read_png(self.root / row.rgb, cv2.IMREAD_COLOR), self.read_xyz(row)
+
+    def read_xyz(self, row: SampleRow) -> np.ndarray:
+        """The sample's XYZ PNG as stored (uint16, OpenCV's Z, Y, X channel order), without its image.
+
+        Raises:
+            InputError: the file is missing, truncated or damaged, or no 16-bit 3-channel PNG.
+        """
         png = read_png(self.root / row.xyz, cv2.IMREAD_UNCHANGED)
         if png.dtype != np.uint16 or png.ndim != 3 or png.shape[2] != 3:
             raise InputError(f"{self.root / row.xyz}: expected a 16-bit 3-channel XYZ PNG, got {png.dtype} of "
                              f"shape {png.shape}")
-        return bgr, png
+        return png
 
     def load(self, row: SampleRow) -> Sample:
         """Images and boxes of one sample."""
