@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from shared_files import link_recordings
 from fusion_pipeline import demo
 from fusion_pipeline.preset import load_preset
 
@@ -49,13 +50,17 @@ except Interrupted as err:
 
 
 @pytest.mark.slow
-def test_quick_demo_stopped_in_training_leaves_no_process_and_continues_to_table_iii(tmp_path: Path) -> None:
-    """One quick demo for the whole chain: SIGTERM while the models train, then the same command finishes."""
+def test_quick_demo_stopped_in_training_leaves_no_process_and_continues_to_table_iii(tmp_path: Path,
+                                                                                    quick_recordings: Path) -> None:
+    """One quick demo for the whole chain: SIGTERM while the models train, then the same command finishes.
+
+    It starts from the quick demo's recordings, written by the demo's own first stage in a fixture."""
     import os
     import signal
     import uuid
 
     out, marker = tmp_path / "demo", f"FUSION_TEST_{uuid.uuid4().hex}"
+    link_recordings(quick_recordings, out / "recordings")
     proc_fs = Path("/proc/self/environ").exists()  # finding the training processes needs Linux /proc
     proc = subprocess.Popen([sys.executable, "-c", RUN_QUICK_DEMO, str(out)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, marker: "1"})
@@ -96,7 +101,7 @@ def _check_quick_demo(out: Path, r: subprocess.CompletedProcess) -> None:
     assert "## Table IV" in readme and all(f"(table4/{f}.png)" in readme for f in ("LF-GL", "SF-LL", "CF-GL", "CF-CD"))
     for flight in ("LF-GL", "SF-LL", "CF-GL", "CF-CD"):
         summary = json.loads((out / "table4" / f"{flight}-static" / "summary.json").read_text())
-        assert summary["frames"] >= 15
+        assert summary["frames"] >= 12
     for modality in ("rgb", "xyz", "fused"):
         results = json.loads((out / "eval" / modality / "results.json").read_text())
         assert results["model"]["modality"] == modality and results["dataset"]["split"] == "test"
@@ -174,7 +179,7 @@ def test_claim_folder_refuses_a_broken_marker_and_a_file_as_the_folder(tmp_path:
 
 def test_banner_names_preset_model_input_epochs_device_and_folder() -> None:
     line = demo.banner(load_preset("quick"), "cpu", Path("runs/x"))
-    assert line == "fusion demo (quick, seed 0): nano model, 128x96, 3 epochs, cpu; report in runs/x"
+    assert line == "fusion demo (quick, seed 0): nano model, 128x96, 2 epochs, cpu; report in runs/x"
 
 
 @pytest.mark.parametrize(("args", "folder", "seed"), [((), "runs/demo", 0), (("--seed", "3"), "runs/demo-seed3", 3),

@@ -13,10 +13,10 @@ from fusion_data.synth.world import FLIGHTS
 
 PRESETS = ("quick", "default", "full")
 #: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since its recordings grew by
-#: 0.2 s for k = 40): a changed name, seed or length would make other recordings (and other figures) than the
-#: published ones.
+#: 0.2 s for k = 40; quick: since its test recordings became 1 s, the shortest): a changed name, seed or length
+#: would make other recordings (and other figures) than the published ones.
 PLAN_DIGESTS = {
-    "quick": "7d31f7014269783eb635fce3349e38e81cf756eba0cbac995e30782218b45645",
+    "quick": "a847246a33b08ef16cd691749b0d50a9a8a77c552c2ff5670b8668b63ad1e490",
     "default": "926b8de330c887af4993c671e0a22d8802cac412e1a40fcf56367dfb9b5ea98d",
     "full": "e792ea3af3e864dcedf80a0fb2bffcc5c7fbf29dea5262cf0e546d6c70d9d702",
 }
@@ -33,7 +33,7 @@ def test_the_quick_plan_flies_every_pattern_in_train_and_one_in_val_and_test() -
     gl = [(r.name, r.seed, r.seconds) for r in plan if r.subset == "GL"]
     assert gl == [("gl-train-field-square", 1000, 1.0), ("gl-train-field-circle", 1001, 1.0),
                   ("gl-train-field-line", 1002, 1.0), ("gl-train-field-hover", 1003, 1.0),
-                  ("gl-val-field-circle", 1100, 1.0), ("gl-test-field-line", 1200, 1.5)]
+                  ("gl-val-field-circle", 1100, 1.0), ("gl-test-field-line", 1200, 1.0)]
     assert [r.name for r in plan][-1] == "gl-d-test-field-line" and plan[-1].seed == 4200
 
 

@@ -11,13 +11,14 @@ from fusion_data.errors import ConfigError
 
 NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
 ALL_LAYOUTS = ["field", "street", "forest", "hangar"]
-#: The demo's sizes (what a run folder's demo.json holds): quick and full as before the presets became YAML
-#: files; default since the training recipe study (k = 40, flips and range zooms, recordings 0.2 s longer).
+#: The demo's sizes (what a run folder's demo.json holds): full as before the presets became YAML files; quick
+#: since it was cut to stay under a minute (1 s test flights, two epochs); default since the training recipe
+#: study (k = 40, flips and range zooms, recordings 0.2 s longer).
 EARLIER = {
-    "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.5}, "k": 10, "model": "nano",
-              "imgsz": [128, 96], "epochs": 3, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 3,
+    "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.0}, "k": 10, "model": "nano",
+              "imgsz": [128, 96], "epochs": 2, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 2,
               "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ["field"],
-              "track_seconds": 2.0},
+              "track_seconds": 1.5},
     "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
                 "imgsz": [320, 192], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
                 "method": "discretized", "gamma": 0.1,
@@ -40,8 +41,8 @@ def test_shipped_presets_hold_the_demos_sizes_in_the_same_order(name: str) -> No
 def test_train_settings_give_adam_a_cosine_schedule_and_sgd_darknets_steps() -> None:
     model_cfg, cfg = train_settings(load_preset("quick"))
     assert model_cfg.name == "nano"
-    assert (cfg.epochs, cfg.batch, cfg.imgsz, cfg.optimizer, cfg.lr) == (3, 8, (128, 96), "adam", 0.003)
-    assert (cfg.burn_in, cfg.schedule, cfg.val_every) == (50, "cosine", 3)
+    assert (cfg.epochs, cfg.batch, cfg.imgsz, cfg.optimizer, cfg.lr) == (2, 8, (128, 96), "adam", 0.003)
+    assert (cfg.burn_in, cfg.schedule, cfg.val_every) == (50, "cosine", 2)
     assert cfg.augment.hflip == 0.0 and cfg.augment.saturation == 1.0 and cfg.augment.mosaic == 0.0
     model_cfg, cfg = train_settings(load_preset("full"))
     assert model_cfg.name == "full" and (cfg.optimizer, cfg.burn_in, cfg.schedule) == ("sgd", 1000, "step")
@@ -84,7 +85,7 @@ def test_replace_validates_as_loading_does(change: dict, message: str) -> None:
 def test_a_preset_is_frozen_and_replace_makes_a_changed_copy() -> None:
     quick = load_preset("quick")
     longer = quick.replace(epochs=5, name="quick-5")
-    assert (longer.epochs, longer.name, quick.epochs) == (5, "quick-5", 3)
+    assert (longer.epochs, longer.name, quick.epochs) == (5, "quick-5", 2)
     assert isinstance(longer, DemoPreset)
     with pytest.raises(ValueError, match="frozen"):
         quick.epochs = 4
