@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import os
 import signal
 from pathlib import Path
 
 import pytest
+
+# Under pytest-xdist each core runs a worker: torch (and what the tests start, which inherits the variable) on
+# one thread each instead of every worker on every core. Set before anything imports torch.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from fusion_data.synth.config import FORMAT_SUFFIX, SynthConfig
 from fusion_data.synth.recorder import SynthSummary, synthesize
@@ -48,6 +54,19 @@ class RecordingFactory:
 def recording(tmp_path_factory: pytest.TempPathFactory) -> RecordingFactory:
     """``recording(format="mcap", scenario="LL", ...)`` -> SynthSummary of a 1.5 s recording (cached)."""
     return RecordingFactory(tmp_path_factory.mktemp("recordings"))
+
+
+@pytest.fixture(scope="session")
+def quick_recordings(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quick demo's recordings, as its first stage writes them (``fusion_pipeline.stages.synthesise``), once
+    per session: the demo and experiment tests that start from them link them into their own folders
+    (``shared_files.link_recordings``) instead of writing the same 24 recordings again."""
+    from fusion_pipeline.preset import load_preset
+    from fusion_pipeline.stages import synthesise
+
+    folder = tmp_path_factory.mktemp("quick-recordings")
+    synthesise(folder, load_preset("quick"))
+    return folder
 
 
 @pytest.fixture(scope="session")

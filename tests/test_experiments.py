@@ -7,13 +7,15 @@ import sys
 from pathlib import Path
 
 import pytest
+from shared_files import link_recordings
 
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "table3.py"
 
 
 @pytest.mark.slow
-def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path) -> None:
+def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path, quick_recordings: Path) -> None:
     out = tmp_path / "table3"
+    link_recordings(quick_recordings, out / "recordings")  # the smoke size flies the quick demo's plan
     r = subprocess.run([sys.executable, str(SCRIPT), "--out", str(out), "--size", "smoke", "--device", "cpu"],
                        capture_output=True, text=True, check=False, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
