@@ -39,7 +39,7 @@ from fusion_train.model import MASKS, STRIDES
 
 from fusion_data.dataset.camera_fit import CameraFit, fit_camera
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.dataset.format import decode_xyz, encode_xyz, sample_id
+from fusion_data.dataset.format import quantize_xyz, sample_id
 from fusion_data.dataset.frames import FramePreparer, preprocessor
 from fusion_data.dataset.jobs import Job, JobResult
 from fusion_data.dataset.skips import Skip
@@ -224,8 +224,9 @@ class _FrameHandler:
         r = self.runner
         inputs, boxes = [], []
         for f in frames:
-            bgr, png, _, lb = letterboxed(f.bgr, encode_xyz(f.xyz.xyz, f.xyz.valid), np.zeros((0, 5)), r.imgsz)
-            inputs.append(to_input(bgr, decode_xyz(png)[0], r.modality, r.normalization))
+            # the XYZ the dataset's files would hold, letterboxed as evaluation letterboxes their codes
+            bgr, xyz, _, lb = letterboxed(f.bgr, quantize_xyz(f.xyz.xyz, f.xyz.valid), np.zeros((0, 5)), r.imgsz)
+            inputs.append(to_input(bgr, xyz, r.modality, r.normalization))
             boxes.append(lb)
         with torch.no_grad():
             rows = r.decoded(torch.from_numpy(np.stack(inputs)).to(r.device))

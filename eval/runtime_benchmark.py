@@ -6,8 +6,8 @@ detect`` runs per frame, each stage timed on its own and then the whole chain:
 
 - pc_pre as the build runs it (:func:`fusion_data.dataset.frames.preprocessor` with the build's default
   up-sampling: discretized, gamma 0.1, l = 5);
-- the detector's input as ``fusion detect`` makes it (letterbox into the network's size, the XYZ image
-  through its dataset codes, normalisation);
+- the detector's input as ``fusion detect`` makes it (the XYZ image quantised as the dataset stores it,
+  letterbox into the network's size, normalisation);
 - the network and NMS for each model preset, untrained (weights do not change the time), fused RGBXYZ,
   batch 1, through :func:`fusion_eval.runner.load_runner`: the checkpoint in PyTorch fp32, the same in bf16
   autocast, and the file ``fusion export`` writes in ONNX Runtime;
@@ -54,7 +54,7 @@ from fusion_train.predict import autocast
 
 from fusion_data.bench import BenchReport
 from fusion_data.dataset.config import BuildConfig
-from fusion_data.dataset.format import decode_xyz, encode_xyz
+from fusion_data.dataset.format import quantize_xyz
 from fusion_data.dataset.frames import preprocessor
 from fusion_data.errors import ConfigError, StateError
 from fusion_data.preprocess.accumulate import Scan
@@ -173,9 +173,10 @@ class Chain:
         return self.pre(f.scans, f.trajectory, f.t_ns)
 
     def network_input(self, xyz: FrameXYZ) -> torch.Tensor:
-        """The (1, 6, H, W) input as ``fusion detect`` makes it: letterbox, XYZ through its codes, normalise."""
-        bgr, png, _, _ = letterboxed(self.frame.image, encode_xyz(xyz.xyz, xyz.valid), np.zeros((0, 5)), self.imgsz)
-        return torch.from_numpy(to_input(bgr, decode_xyz(png)[0], "fused", self.norm)[None])
+        """The (1, 6, H, W) input as ``fusion detect`` makes it: XYZ quantised as the dataset stores it,
+        letterbox, normalise."""
+        bgr, x, _, _ = letterboxed(self.frame.image, quantize_xyz(xyz.xyz, xyz.valid), np.zeros((0, 5)), self.imgsz)
+        return torch.from_numpy(to_input(bgr, x, "fused", self.norm)[None])
 
     @staticmethod
     def detect(runner: Runner, images: torch.Tensor) -> np.ndarray:
@@ -261,7 +262,7 @@ def frame_rows(chain: Chain, repeats: int, budget_s: float) -> list[StageRow]:
         _row(f"pc_pre ({cfg.method}, gamma {cfg.gamma:g}, l = {cfg.kernel}, k = {chain.pre.k})",
              measure(chain.pc_pre, repeats, budget_s), PAPER_MS.get(f"{cfg.method} {cfg.gamma:g}"),
              max_ms=PC_PRE_GOAL_MS),
-        _row(f"detector input (letterbox to {w}x{h}, XYZ codes, normalisation)",
+        _row(f"detector input (XYZ quantised as stored, letterbox to {w}x{h}, normalisation)",
              measure(lambda: chain.network_input(xyz), repeats, budget_s)),
         _row("Algorithm 1 (observe, truth box)", measure(lambda: chain.observe(xyz), repeats, budget_s)),
         _row("vEKF update alone", measure(lambda: chain.update(obs), repeats, budget_s)),

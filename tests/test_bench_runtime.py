@@ -16,7 +16,7 @@ def test_runtime_report_has_every_stage_with_positive_times():
     report = runtime_report(repeats=1, models=("nano",), imgsz=(64, 64), say=said.append)
     stages = [r.stage for r in report.rows]
     assert stages[0] == "pc_pre (discretized, gamma 0.1, l = 5, k = 40)"
-    assert stages[1] == "detector input (letterbox to 64x64, XYZ codes, normalisation)"
+    assert stages[1] == "detector input (XYZ quantised as stored, letterbox to 64x64, normalisation)"
     assert stages[2:6] == ["Algorithm 1 (observe, truth box)", "vEKF update alone",
                            "vEKF update thread: Algorithm 1 + update", "vEKF prediction thread: one prediction"]
     assert stages[6:9] == [f"detector nano, {label} (network + NMS)" for label in BACKENDS.values()]

@@ -946,3 +946,29 @@ def test_dataset_reader_truncated_and_wrong_images(tmp_path):
     assert cv2.imwrite(str(xyz), np.zeros((DH, DW, 3), np.uint8))  # 8-bit, not the XYZ encoding
     with pytest.raises(InputError, match=r"xyz/rec_200\.png: expected a 16-bit 3-channel XYZ PNG, got uint8"):
         ds.load(ds.rows[1])
+
+
+@settings(max_examples=60, deadline=None)
+@given(hnp.arrays(np.float32, (5, 7, 3), elements=st.floats(-400.0, 400.0, width=32)),
+       hnp.arrays(np.bool_, (5, 7)))
+def test_quantize_xyz_is_the_code_round_trip_bit_for_bit(xyz, valid):
+    """Coordinates beyond the codes' +-327.67 m clip as the codes do; invalid pixels are 0 whatever they held."""
+    xyz = xyz.copy()
+    xyz[~valid] = np.nan  # what an invalid pixel holds does not matter
+    expected, _ = fmt.decode_xyz(fmt.encode_xyz(np.nan_to_num(xyz), valid))
+    got = fmt.quantize_xyz(xyz, valid)
+    assert got.dtype == np.float32 and got.tobytes() == expected.tobytes()
+
+
+def test_letterboxing_the_quantised_xyz_gives_what_letterboxing_its_codes_gives():
+    """``fusion detect`` letterboxes the quantised metres; evaluation letterboxes the files' codes and decodes."""
+    from fusion_train.data import letterboxed
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(-60, 60, (376, 672, 3)).astype(np.float32)
+    valid = rng.random((376, 672)) < 0.1
+    bgr = rng.integers(0, 255, (376, 672, 3), dtype=np.uint8)
+    for imgsz in ((512, 512), (320, 192), (96, 64)):
+        _, codes, _, _ = letterboxed(bgr, fmt.encode_xyz(xyz, valid), np.zeros((0, 5)), imgsz)
+        _, metres, _, _ = letterboxed(bgr, fmt.quantize_xyz(xyz, valid), np.zeros((0, 5)), imgsz)
+        assert metres.tobytes() == fmt.decode_xyz(codes)[0].tobytes()

@@ -137,6 +137,21 @@ def decode_xyz(png: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return xyz, valid
 
 
+def quantize_xyz(xyz: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """XYZ metres as the dataset stores them: ``decode_xyz(encode_xyz(xyz, valid))[0]`` bit for bit, without the
+    codes: float32, 0 where invalid.
+
+    What ``fusion detect`` feeds a model trained on the dataset's files, three times faster than the round trip
+    (it decodes every pixel of the network input; this computes only the pixels with data, a few percent of a
+    frame). Nearest-neighbour resampling commutes with it, so letterboxing after it gives what letterboxing the
+    codes and decoding them gives.
+    """
+    out = np.zeros(xyz.shape, np.float32)
+    codes = np.clip(np.rint(xyz[valid].astype(np.float64) / XYZ_SCALE_M) + XYZ_OFFSET, 1, 65535).astype(np.float32)
+    out[valid] = (codes - np.float32(XYZ_OFFSET)) / np.float32(round(1 / XYZ_SCALE_M))  # as the decode table
+    return out
+
+
 def write_png(path: Path, image: np.ndarray) -> None:
     """An image (uint8 BGR or uint16) as PNG, atomically.
 
