@@ -241,6 +241,20 @@ def test_a_trained_model_exports_at_512(overfit_run: tuple[Path, float], tmp_pat
     assert summary.max_abs_diff < 1e-3
 
 
+def test_exports_carry_the_training_datasets_build_settings(overfit_run: tuple[Path, float], tmp_path: Path) -> None:
+    """``fusion detect`` prepares frames with the dataset's k and up-sampling from an export as from its
+    checkpoint; the dataset's folder stays out of a file that is shipped."""
+    from fusion_eval.runner import load_runner
+
+    run, _ = overfit_run
+    recorded = load_checkpoint(run / "last.pt")["dataset"]
+    assert recorded["build"]["k"] == 10 and "path" in recorded
+    for fmt, name in (("onnx", "m.onnx"), ("torchscript", "m.torchscript")):
+        export(run / "last.pt", fmt, tmp_path / name)
+        dataset = load_runner(tmp_path / name, "cpu").dataset
+        assert dataset == {k: v for k, v in recorded.items() if k != "path"}, fmt
+
+
 def test_an_output_path_that_is_a_folder_is_refused_first(tmp_path: Path) -> None:
     ckpt = _checkpoint(tmp_path / "m.pt", "fused")
     (tmp_path / "taken.onnx").mkdir()

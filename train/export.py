@@ -20,7 +20,9 @@ width too with ``dynamic``.
 
 Metadata (ONNX ``metadata_props``, TorchScript ``_extra_files["fusion.json"]``):
 format and version, architecture, class names, modality, channels, input
-size, normalisation, anchors, strides, output names and shapes, opset.
+size, normalisation, anchors, strides, output names and shapes, opset, and
+the training dataset's identity as the checkpoint records it (its image
+size and build settings, not its folder).
 
 ONNX uses PyTorch's TorchScript-based exporter, which writes the opset asked
 for; the dynamo exporter may silently write another (it stays at 18). The
@@ -115,7 +117,14 @@ def metadata(ckpt: Checkpoint, imgsz: tuple[int, int], fmt: str, opset: int | No
             "outputs": [*([] if raw_only else ["detections"]), *detector.raw_outputs],
             "detection_columns": [*DECODED_COLUMNS, *classes], "postprocess_columns": list(DETECTION_COLUMNS),
             "model": meta.model.model_dump(mode="json"), "source": ckpt.path.name,
-            "source_sha256": sha256_file(ckpt.path)[0]}
+            "source_sha256": sha256_file(ckpt.path)[0], "dataset": _dataset_identity(meta.dataset)}
+
+
+def _dataset_identity(dataset: dict | None) -> dict | None:
+    """What the checkpoint records of its training dataset (image size, build settings such as k and the
+    up-sampling, classes, fingerprint), without the folder it was on: ``fusion detect`` prepares a recording's
+    frames with those settings from an exported model as from its checkpoint."""
+    return None if dataset is None else {k: v for k, v in dataset.items() if k != "path"}
 
 
 @dataclass(frozen=True)
