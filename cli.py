@@ -444,21 +444,34 @@ def export_(
     half: bool = typer.Option(False, "--half", help="float16 weights and input (for GPUs)."),
     raw_only: bool = typer.Option(False, "--raw-only", help="Only the raw head outputs, no decoded detections."),
     device: str = typer.Option("cpu", "--device", help="Device to trace on (cuda for --half)."),
+    int8: Path | None = typer.Option(None, "--int8", help="Quantize to int8 (ONNX Runtime, for CPUs), calibrated "
+                                     "on this dataset's training split.", show_default=False),
+    calibration: Literal["minmax", "percentile"] = typer.Option("minmax", "--calibration",
+                                                                help="int8 activation ranges."),
+    calibration_samples: int = typer.Option(64, "--calibration-samples", help="Training samples calibrating --int8."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Output file.", show_default="beside the checkpoint"),
 ) -> None:
     """A checkpoint as ONNX or TorchScript, with its metadata; parity with PyTorch is checked before writing."""
-    from fusion_train.export import export
+    from fusion_train.export import Int8Request, export
     from fusion_train.trainer import resolve_device
 
+    request = None if int8 is None else Int8Request(int8, calibration_samples, calibration)
     summary = export(checkpoint, fmt, out, _imgsz(imgsz) if imgsz else None, dynamic, opset, half, raw_only,
-                     resolve_device(device))
+                     resolve_device(device), request)
     m = summary.metadata
     opset_note = f", opset {m['opset']}" if fmt == "onnx" else ""
     _say(f"wrote {summary.path} ({fmt}{opset_note}, {m['modality']} "
          f"{','.join(m['channels'])}, {m['imgsz'][0]}x{m['imgsz'][1]}{', dynamic size' if dynamic else ''}, "
-         f"{m['dtype']}): max |difference| to PyTorch {summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g}"
+         f"{m['dtype']}): {'the float32 graph: ' if int8 else ''}max |difference| to PyTorch "
+         f"{summary.max_abs_diff:.2e} (tolerance {summary.tolerance:g}"
          + (f" + {summary.rtol:g} x |value|)" if half else f"; decoded sizes {summary.rtol:g} x |value|)")
          + (f"; to the float32 checkpoint {summary.fp32_diff:.2e}" if half else ""))
+    if summary.int8 is not None:
+        a, q = summary.int8, m["quantization"]
+        _say(f"int8: {q['method']} ranges of {q['samples']} training samples; on {a.samples} {q['compared_on']} "
+             "samples "
+             f"it finds {a.matched} of float32's {a.detections} detections (score > 0.25, IoU >= 0.5), "
+             f"{a.extra} others, scores within {a.max_score_diff:.3f}; fusion eval measures its mAP")
 
 
 @app.command()
@@ -654,8 +667,9 @@ def bench_runtime(
     repeats: int = typer.Option(20, "--repeats", min=1, help="Timed runs per stage (medians are reported); a row "
                                 "stops earlier after --budget seconds of runs."),
     models: str = typer.Option("nano,full", "--models", help="Model presets, comma separated."),
-    backends: str = typer.Option("fp32,bf16,onnx", "--backends", help="Detector backends, comma separated: fp32 "
-                                 "(PyTorch), bf16 (PyTorch autocast), onnx (ONNX Runtime)."),
+    backends: str = typer.Option("fp32,bf16,onnx,int8", "--backends", help="Detector backends, comma separated: "
+                                 "fp32 (PyTorch), bf16 (PyTorch autocast), onnx (ONNX Runtime), int8 (ONNX "
+                                 "Runtime, fusion export --int8)."),
     imgsz: str = typer.Option("512", "--imgsz", help="Network input: N or WxH (the paper's 512x512)."),
     k: int = typer.Option(40, "--k", min=1, help="Scans accumulated per frame."),
     budget: float = typer.Option(5.0, "--budget", min=0.0, help="Seconds of runs after which a row stops (at least "

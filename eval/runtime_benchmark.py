@@ -48,7 +48,7 @@ from fusion_train.checkpoint import save_checkpoint
 from fusion_train.config import ModelConfig
 from fusion_train.data import Normalization, letterboxed, to_input
 from fusion_train.decode import postprocess
-from fusion_train.export import export
+from fusion_train.export import Int8Request, export
 from fusion_train.model import build_model
 from fusion_train.predict import autocast
 
@@ -75,7 +75,8 @@ PREDICT_GOAL_MS = 0.05
 UPDATE_GOAL_MS = 1.0
 CHAIN_GOAL_FPS = {"nano": 10.0, "full": 2.0}
 #: The detector backends, in the order they are timed: name -> what the table calls it.
-BACKENDS = {"fp32": "PyTorch fp32", "bf16": "PyTorch bf16 autocast", "onnx": "ONNX Runtime fp32"}
+BACKENDS = {"fp32": "PyTorch fp32", "bf16": "PyTorch bf16 autocast", "onnx": "ONNX Runtime fp32",
+            "int8": "ONNX Runtime int8"}
 #: ``fusion detect``'s defaults: score threshold and NMS IoU.
 CONF, NMS = 0.25, 0.45
 #: The twist's period (the vEKF predicts at 100 Hz) and a twist with some yaw (the cost does not depend on it).
@@ -222,13 +223,17 @@ def _bf16(runner: Runner) -> Runner:
 
 
 def model_runners(model: str, imgsz: tuple[int, int], folder: Path, seed: int = 0,
-                  backends: Sequence[str] = tuple(BACKENDS)) -> dict[str, Runner]:
+                  backends: Sequence[str] = tuple(BACKENDS), calibration: torch.Tensor | None = None
+                  ) -> dict[str, Runner]:
     """The untrained fused model of preset ``model`` per backend of ``backends`` (of :data:`BACKENDS`): a
     checkpoint written to ``folder``, loaded as ``fusion detect`` loads it, and (for ONNX Runtime) its
-    ``fusion export`` ONNX file."""
+    ``fusion export`` ONNX file; int8 calibrated on the network input ``calibration`` (an untrained model's
+    ranges: the time of int8 kernels does not depend on them)."""
     from fusion_data.config import load_model, resolve_preset
 
     cfg = load_model(ModelConfig, resolve_preset("model", model))
+    if calibration is None:
+        calibration = torch.rand(1, 6, imgsz[1], imgsz[0], generator=torch.Generator().manual_seed(seed))
     torch.manual_seed(seed)
     net = build_model(cfg, "fused", 1).eval()
     ckpt = folder / f"{cfg.name}.pt"
@@ -238,7 +243,9 @@ def model_runners(model: str, imgsz: tuple[int, int], folder: Path, seed: int = 
     fp32 = load_runner(ckpt)
     makers: dict[str, Callable[[], Runner]] = {
         "fp32": lambda: fp32, "bf16": lambda: _bf16(fp32),
-        "onnx": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.onnx").path)}
+        "onnx": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.onnx").path),
+        "int8": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.int8.onnx",
+                                           int8=Int8Request(None, inputs=(calibration.numpy(),))).path)}
     return {b: makers[b]() for b in backends}
 
 
@@ -359,7 +366,7 @@ def runtime_report(repeats: int = 20, models: Sequence[str] = ("nano", "full"), 
     with tempfile.TemporaryDirectory() as tmp:
         for model in models:
             tell(f"timing the {model} model ({', '.join(backends)}) and the whole chain with it ...")
-            runners = model_runners(model, imgsz, Path(tmp), seed, backends)
+            runners = model_runners(model, imgsz, Path(tmp), seed, backends, chain.network_input(chain.xyz))
             model_part, best[model] = model_rows(chain, model, runners, repeats, budget_s)
             rows += model_part
     obs, frame = chain.observation, chain.frame
@@ -371,7 +378,7 @@ def runtime_report(repeats: int = 20, models: Sequence[str] = ("nano", "full"), 
     lines = [_header(meta, obs), format_table(rows)]
     if "bf16" in backends and m["bf16_native"] is False:
         lines.append("bf16 is emulated on this CPU (no AVX512-BF16 or AMX): its rows are what autocast costs here, "
-                     "not what bf16 hardware gives (--backends fp32,onnx leaves them out)")
+                     "not what bf16 hardware gives (--backends fp32,onnx,int8 leaves them out)")
     return BenchReport(meta, rows, lines, {"best_backend": best, "target": target})
 
 

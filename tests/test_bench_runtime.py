@@ -19,10 +19,11 @@ def test_runtime_report_has_every_stage_with_positive_times():
     assert stages[1] == "detector input (XYZ quantised as stored, letterbox to 64x64, normalisation)"
     assert stages[2:6] == ["Algorithm 1 (observe, truth box)", "vEKF update alone",
                            "vEKF update thread: Algorithm 1 + update", "vEKF prediction thread: one prediction"]
-    assert stages[6:9] == [f"detector nano, {label} (network + NMS)" for label in BACKENDS.values()]
+    assert stages[6:10] == [f"detector nano, {label} (network + NMS)" for label in BACKENDS.values()]
+    assert list(BACKENDS) == ["fp32", "bf16", "onnx", "int8"]
     best = report.extra["best_backend"]["nano"]
-    assert best in BACKENDS and stages[9] == f"whole chain per frame, nano ({BACKENDS[best]})"
-    assert len(stages) == 10 and len(said) == 2
+    assert best in BACKENDS and stages[10] == f"whole chain per frame, nano ({BACKENDS[best]})"
+    assert len(stages) == 11 and len(said) == 2
     for r in report.rows:
         assert math.isfinite(r.median_ms) and r.median_ms > 0 and r.iqr_ms >= 0 and r.runs == 1, r
         assert math.isclose(r.frames_per_s, 1e3 / r.median_ms)

@@ -43,11 +43,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from fusion_train.checkpoint import Checkpoint, read_checkpoint
+from fusion_train.data import Normalization
 from fusion_train.decode import DETECTION_COLUMNS
 from fusion_train.detectors import DEFAULT_ARCHITECTURE, architectures, detector_of, get_detector
 from fusion_train.detectors.base import DECODED_COLUMNS, Detector
+from fusion_train.quantize import CALIBRATION_SAMPLES, DEFAULT_METHOD, Agreement, Calibration
 from torch import nn
 
+from fusion_data.dataset.reader import Dataset
 from fusion_data.errors import ConfigError, InputError, StateError
 from fusion_data.files import check_out_file, fs_error, sha256_file, temp_path
 
@@ -89,6 +92,33 @@ class ExportSummary:
     rtol: float  # the relative part: decoded sizes (every value with half)
     fp32_diff: float  # to the float32 checkpoint (equals max_abs_diff unless half)
     metadata: dict
+    int8: Agreement | None = None  # with --int8: the int8 file against the float32 graph on validation samples
+
+
+@dataclass(frozen=True)
+class Int8Request:
+    """``fusion export --int8``: the dataset whose training split calibrates (and whose validation split is
+    compared), the samples and the method; or, for benchmarks, the network inputs that do both."""
+
+    dataset: Path | None
+    samples: int = CALIBRATION_SAMPLES
+    method: str = DEFAULT_METHOD
+    inputs: tuple[np.ndarray, ...] = ()  # (1, C, H, W) float32 inputs, used where ``dataset`` is None
+
+    def calibration(self, modality: str, norm: Normalization, imgsz: tuple[int, int]
+                    ) -> tuple[list[np.ndarray], list[np.ndarray], Calibration]:
+        """(calibration inputs, held-out inputs, their record): the training split calibrates, the validation
+        split (else the test split, else the training split) is compared."""
+        from fusion_train.quantize import CHECK_SAMPLES, sample_inputs
+
+        if self.dataset is None:
+            return list(self.inputs), list(self.inputs), Calibration(self.method, len(self.inputs), "given inputs",
+                                                                     "given inputs", None)
+        ds = Dataset(self.dataset)
+        held_split = next(s for s in ("val", "test", "train") if s == "train" or ds.select(split=s))
+        calib = sample_inputs(self.dataset, "train", self.samples, modality, norm, imgsz)
+        held = sample_inputs(self.dataset, held_split, CHECK_SAMPLES, modality, norm, imgsz)
+        return calib, held, Calibration(self.method, len(calib), "train", held_split, ds.meta.get("fingerprint"))
 
 
 def model_from_checkpoint(ckpt: dict | Checkpoint, path: str | Path = "checkpoint") -> nn.Module:
@@ -140,12 +170,14 @@ class _Request:
     half: bool
     raw_only: bool
     device: torch.device
+    int8: Int8Request | None = None
 
 
 def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgsz: tuple[int, int] | None = None,
            dynamic: bool = False, opset: int = 17, half: bool = False, raw_only: bool = False,
-           device: str = "cpu") -> ExportSummary:
-    """Export a checkpoint; see the module docstring.
+           device: str = "cpu", int8: Int8Request | None = None) -> ExportSummary:
+    """Export a checkpoint; see the module docstring. With ``int8``, the ONNX file is quantized
+    (:mod:`fusion_train.quantize`) after the float32 graph has passed its parity check.
 
     Raises:
         InputError: the checkpoint is unreadable or inconsistent, or the file cannot be written (a full disk;
@@ -155,7 +187,7 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
         StateError: the output path is an existing folder; the exported model does not reproduce PyTorch
             within the tolerance, or the exporter wrote another opset than asked.
     """
-    req = _request(Path(checkpoint), fmt, out, imgsz, dynamic, opset, half, raw_only, device)
+    req = _request(Path(checkpoint), fmt, out, imgsz, dynamic, opset, half, raw_only, device, int8)
     dtype = torch.float16 if half else torch.float32
     wrapper = ExportedDetector(req.ckpt.model().to(req.device, dtype), raw_only).eval()
     w, h = req.imgsz
@@ -175,31 +207,72 @@ def export(checkpoint: str | Path, fmt: str, out: str | Path | None = None, imgs
         req.path.parent.mkdir(parents=True, exist_ok=True)
         outputs = _write(req, wrapper, example, tmp, meta)
         diff, tol, rtol = check_parity(req.path, meta["outputs"], reference, outputs, wrapper.detector, fmt, half)
+        quantized = None if req.int8 is None else _quantize(req, tmp, meta)
         os.replace(tmp, req.path)
     except OSError as err:
         raise fs_error(req.path, err, "cannot write the export") from err
     finally:
         tmp.unlink(missing_ok=True)
     fp32_diff = max(float(np.abs(a - b).max()) for a, b in zip(fp32, outputs, strict=True))
-    return ExportSummary(req.path, fmt, diff, tol, rtol, fp32_diff, meta)
+    return ExportSummary(req.path, fmt, diff, tol, rtol, fp32_diff, meta, quantized)
+
+
+def _quantize(req: _Request, path: Path, meta: dict) -> Agreement:
+    """Replace the checked float32 file ``path`` by its int8 model, calibrated on the training split of
+    ``req.int8.dataset``; returns how its detections agree with float32's on validation samples."""
+    from fusion_train import quantize as q
+
+    assert req.int8 is not None
+    calib, held, record = req.int8.calibration(req.ckpt.meta.modality, req.ckpt.meta.normalization, req.imgsz)
+    qpath = path.with_name(path.name + ".int8")
+    try:
+        raw = [n for n in meta["outputs"] if n != "detections"]
+        excluded = q.quantize(path, qpath, calib, raw, req.int8.method)
+        meta.update(dtype="int8", quantization=record.to_dict(excluded))
+        _set_metadata(qpath, meta)
+        fp32, int8 = _onnx_session(path), _onnx_session(qpath)
+        found = q.agreement([_decoded_rows(fp32, x, req, meta) for x in held],
+                            [_decoded_rows(int8, x, req, meta) for x in held])
+        os.replace(qpath, path)
+    finally:
+        qpath.unlink(missing_ok=True)
+    return found
 
 
 def _request(checkpoint: Path, fmt: str, out: str | Path | None, imgsz: tuple[int, int] | None, dynamic: bool,
-             opset: int, half: bool, raw_only: bool, device: str) -> _Request:
+             opset: int, half: bool, raw_only: bool, device: str, int8: Int8Request | None = None) -> _Request:
     """Check the options and the output path before the checkpoint is read; then read it."""
     if fmt not in TOLERANCE:
         raise ConfigError(f"--format {fmt!r}: expected onnx or torchscript")
+    if int8 is not None:
+        _check_int8(fmt, half, int8)
     if fmt == "onnx" and not MIN_OPSET <= opset <= MAX_OPSET:
         raise ConfigError(f"--opset {opset}: this exporter writes opsets {MIN_OPSET} to {MAX_OPSET}")
     if imgsz is not None and any(s < 32 or s % 32 for s in imgsz):
         raise ConfigError(f"--imgsz {imgsz[0]}x{imgsz[1]}: both sides must be positive multiples of 32")
-    path = Path(out) if out is not None else checkpoint.with_suffix(SUFFIXES[fmt])
+    path = Path(out) if out is not None else checkpoint.with_suffix((".int8" if int8 else "") + SUFFIXES[fmt])
     if path.resolve() == checkpoint.resolve():
         raise ConfigError(f"--out {path}: that is the checkpoint itself; choose another file")
     check_out_file(path, "export file")
     ckpt = read_checkpoint(checkpoint)
     size = (int(imgsz[0]), int(imgsz[1])) if imgsz is not None else ckpt.meta.imgsz
-    return _Request(ckpt, fmt, path, size, dynamic, opset, half, raw_only, torch.device(device))
+    return _Request(ckpt, fmt, path, size, dynamic, opset, half, raw_only, torch.device(device), int8)
+
+
+def _check_int8(fmt: str, half: bool, int8: Int8Request) -> None:
+    """``--int8`` quantizes ONNX float32 graphs, on a readable dataset, with a known method."""
+    from fusion_train.quantize import METHODS
+
+    if fmt != "onnx" or half:
+        raise ConfigError("--int8: quantization writes ONNX from the float32 graph (use --format onnx, no --half)")
+    if int8.samples < 1:
+        raise ConfigError(f"--calibration-samples {int8.samples}: at least 1")
+    if int8.method not in METHODS:
+        raise ConfigError(f"--calibration {int8.method!r}: expected one of {', '.join(METHODS)}")
+    if int8.dataset is None and not int8.inputs:
+        raise ConfigError("--int8: no dataset to calibrate on")
+    if int8.dataset is not None:
+        Dataset(int8.dataset)  # a missing or damaged dataset fails here, before the export's work
 
 
 def _write(req: _Request, wrapper: ExportedDetector, example: torch.Tensor, tmp: Path, meta: dict) -> list[np.ndarray]:
@@ -281,10 +354,8 @@ def _export_onnx(wrapper: ExportedDetector, example: torch.Tensor, path: Path, o
         raise StateError(f"the exporter wrote opset {declared}, not the {opset} asked for; nothing written")
     _declare_fixed_dims(proto, meta["output_shapes"], axes)
     onnx.checker.check_model(proto)
-    for key, value in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
     onnx.save(proto, str(path))
+    _set_metadata(path, meta)
 
 
 def _declare_fixed_dims(proto: object, shapes: dict[str, list], axes: dict[str, dict[int, str]]) -> None:
@@ -298,11 +369,37 @@ def _declare_fixed_dims(proto: object, shapes: dict[str, list], axes: dict[str, 
                 dim.dim_value = int(size)
 
 
-def _run_onnx(path: Path, x: np.ndarray) -> list[np.ndarray]:
+def _onnx_session(path: Path) -> object:
     import onnxruntime as ort
 
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    return [o.astype(np.float32) for o in session.run(None, {"images": x})]
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def _run_onnx(path: Path, x: np.ndarray) -> list[np.ndarray]:
+    session = _onnx_session(path)
+    return [o.astype(np.float32) for o in session.run(None, {"images": x})]  # type: ignore[attr-defined]
+
+
+def _decoded_rows(session: object, x: np.ndarray, req: _Request, meta: dict) -> torch.Tensor:
+    """The (N, 9 + C) decoded rows of one image (batch 1) through an ONNX session of the export."""
+    outs = dict(zip(meta["outputs"], session.run(None, {"images": x}), strict=True))  # type: ignore[attr-defined]
+    if "detections" in outs:
+        return torch.from_numpy(outs["detections"])[0]
+    detector, anchors = req.ckpt.meta.detector, torch.tensor(meta["anchors"], dtype=torch.float32).reshape(-1, 2)
+    raw = tuple(torch.from_numpy(outs[n]) for n in detector.raw_outputs)
+    return detector.decode(raw, anchors, len(meta["classes"]))[0]
+
+
+def _set_metadata(path: Path, meta: dict) -> None:
+    """Write ``meta`` as the ONNX file's metadata_props (replacing what it had)."""
+    import onnx
+
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
+    onnx.save(proto, str(path))
 
 
 def _export_torchscript(wrapper: nn.Module, example: torch.Tensor, path: Path, meta: dict) -> None:
