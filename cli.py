@@ -446,7 +446,7 @@ def export_(
     device: str = typer.Option("cpu", "--device", help="Device to trace on (cuda for --half)."),
     int8: Path | None = typer.Option(None, "--int8", help="Quantize to int8 (ONNX Runtime, for CPUs), calibrated "
                                      "on this dataset's training split.", show_default=False),
-    calibration: Literal["minmax", "percentile"] = typer.Option("minmax", "--calibration",
+    calibration: Literal["percentile", "minmax"] = typer.Option("percentile", "--calibration",
                                                                 help="int8 activation ranges."),
     calibration_samples: int = typer.Option(64, "--calibration-samples", help="Training samples calibrating --int8."),
     out: Path | None = typer.Option(None, "--out", "-o", help="Output file.", show_default="beside the checkpoint"),

@@ -227,8 +227,9 @@ def model_runners(model: str, imgsz: tuple[int, int], folder: Path, seed: int = 
                   ) -> dict[str, Runner]:
     """The untrained fused model of preset ``model`` per backend of ``backends`` (of :data:`BACKENDS`): a
     checkpoint written to ``folder``, loaded as ``fusion detect`` loads it, and (for ONNX Runtime) its
-    ``fusion export`` ONNX file; int8 calibrated on the network input ``calibration`` (an untrained model's
-    ranges: the time of int8 kernels does not depend on them)."""
+    ``fusion export`` ONNX file; int8 calibrated (min-max) on the network input ``calibration``: an untrained
+    model's ranges, but the time of int8 kernels does not depend on them (an untrained model's constant
+    tensors have no percentile histogram)."""
     from fusion_data.config import load_model, resolve_preset
 
     cfg = load_model(ModelConfig, resolve_preset("model", model))
@@ -241,11 +242,11 @@ def model_runners(model: str, imgsz: tuple[int, int], folder: Path, seed: int = 
                            "normalization": Normalization().to_dict(), "anchors": [list(a) for a in cfg.anchors],
                            "imgsz": list(imgsz), "state_dict": net.state_dict()})
     fp32 = load_runner(ckpt)
+    int8 = Int8Request(None, method="minmax", inputs=(calibration.numpy(),))
     makers: dict[str, Callable[[], Runner]] = {
         "fp32": lambda: fp32, "bf16": lambda: _bf16(fp32),
         "onnx": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.onnx").path),
-        "int8": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.int8.onnx",
-                                           int8=Int8Request(None, inputs=(calibration.numpy(),))).path)}
+        "int8": lambda: load_runner(export(ckpt, "onnx", folder / f"{cfg.name}.int8.onnx", int8=int8).path)}
     return {b: makers[b]() for b in backends}
 
 

@@ -8,13 +8,16 @@ same way and scored on the test split (recordings of their own seeds, see
 ``fusion_pipeline.plan.recording_plan``): rows GL, LL, CD, SUM, GL-D+SUM.
 
     python experiments/table3.py --out runs/table3 [--size cpu|gpu|smoke] [--seeds N] [--device auto]
+                                 [--only gamma=0.1/fused,...]
 
 With ``--seeds N`` every model trains N times, with training seeds 0 .. N-1
 on the same data, and each cell is the mean and the standard deviation over
 the seeds (with one seed: the value). Stages that finished are not redone
 (rerun the same command after a stop; a larger N adds seeds to a finished
-run); a folder that holds a run of another size is refused. Prints the table
-next to the paper's and writes it to OUT/table3.md.
+run; ``--only`` trains and scores some of the six models first, and a later
+run without it adds the others); a folder that holds a run of another size
+is refused. Prints the table next to the paper's and writes it to
+OUT/table3.md.
 """
 
 from __future__ import annotations
@@ -50,6 +53,11 @@ SIZES = {
 BUILDS = {"smooth": ("reordered", 0.1), "gamma=0.1": ("discretized", 0.1), "gamma=0.2": ("discretized", 0.2),
           "gamma=1": ("discretized", 1.0)}
 
+#: The six models, DATASET/MODALITY: vision-only does not depend on the up-sampling, so rgb and xyz train on the
+#: smooth dataset only.
+MODELS = [f"{name}/{modality}" for name in BUILDS
+          for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
+
 say = functools.partial(print, flush=True)
 
 
@@ -59,15 +67,21 @@ def main() -> int:
     parser.add_argument("--size", choices=sorted(SIZES), default="cpu")
     parser.add_argument("--seeds", type=int, default=1, help="training seeds per model (mean and std over them)")
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--only", default=None, help="train and score only these models, comma separated "
+                        "DATASET/MODALITY (e.g. gamma=0.1/fused); a later run without it adds the others")
     args = parser.parse_args()
     if args.seeds < 1:
         raise FusionError(f"--seeds {args.seeds}: at least 1")
+    only = None if args.only is None else [m.strip() for m in args.only.split(",") if m.strip()]
+    unknown = [m for m in only or [] if m not in MODELS]
+    if unknown or only == []:
+        raise FusionError(f"--only {args.only!r}: expected some of {', '.join(MODELS)}")
     preset, device, out = SIZES[args.size], resolve_device(args.device), args.out
     claim_folder(out, preset)
     t0 = time.perf_counter()
     try:
         with sigterm_raises():
-            ours = run(out, preset, device, args.seeds)
+            ours = run(out, preset, device, args.seeds, only)
     except (KeyboardInterrupt, Interrupted) as err:
         raise Interrupted(f"stopped: finished stages and each model's last epoch are kept in {out}; "
                           "run the same command again to continue") from err
@@ -77,9 +91,9 @@ def main() -> int:
     return 0
 
 
-def run(out: Path, preset: DemoPreset, device: str, seeds: int = 1) -> str:
-    """Synthesise, build the four datasets, train the six models with each seed and evaluate them; our table
-    in Markdown (mean and standard deviation over the seeds)."""
+def run(out: Path, preset: DemoPreset, device: str, seeds: int = 1, only: list[str] | None = None) -> str:
+    """Synthesise, build the four datasets, train the six models (those of ``only``, names of :data:`MODELS`)
+    with each seed and evaluate them; our table in Markdown (mean and standard deviation over the seeds)."""
     synthesised = synthesise(out / "recordings", preset)
     say(synthesised.describe())
     datasets: dict[str, Path] = {}
@@ -91,15 +105,15 @@ def run(out: Path, preset: DemoPreset, device: str, seeds: int = 1) -> str:
     per_seed = []
     for seed in range(seeds):
         folder = "" if seed == 0 else f"seed{seed}"  # seed 0 where a run without --seeds put its models
-        # vision-only does not depend on the up-sampling: rgb and xyz train on the smooth dataset only
         jobs = [TrainJob(f"{name} {modality} seed {seed}", datasets[name], modality,
                          out / "runs" / folder / name / modality)
-                for name in BUILDS for modality in (("rgb", "xyz", "fused") if name == "smooth" else ("fused",))]
+                for name, modality in (m.split("/") for m in MODELS if only is None or m in only)]
         train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed}), device, False, say)
         results = []
         for name in BUILDS:
             runs = {j.modality: j.run for j in jobs if j.dataset == datasets[name]}
-            results += evaluate(out / "eval" / folder / name, datasets[name], runs, device).results.values()
+            if runs:
+                results += evaluate(out / "eval" / folder / name, datasets[name], runs, device).results.values()
         per_seed.append(results)
     return to_markdown(*(seed_table(per_seed) if seeds > 1 else table(per_seed[0])))
 

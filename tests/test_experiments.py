@@ -82,3 +82,30 @@ def test_seeds_train_every_model_per_seed_in_its_own_folders_and_average_the_cel
     assert scored[:4] == ["eval/smooth", "eval/gamma=0.1", "eval/gamma=0.2", "eval/gamma=1"]
     assert scored[4] == "eval/seed1/smooth"
     assert "| SUM | 20.00 ± 10.00 |" in text and "| GL-D+SUM | - |" in text
+
+
+def test_only_trains_and_scores_the_models_it_names(tmp_path: Path, monkeypatch) -> None:
+    from types import SimpleNamespace
+
+    from fusion_eval.table import Table
+
+    table3 = _table3()
+    trained, scored = [], []
+    monkeypatch.setattr(table3, "synthesise", lambda folder, preset: SimpleNamespace(recordings=(),
+                                                                                       describe=lambda: ""))
+    monkeypatch.setattr(table3, "build", lambda folder, preset, recordings: SimpleNamespace(
+        path=folder, describe=lambda: ""))
+    monkeypatch.setattr(table3, "train_jobs", lambda jobs, *rest: trained.extend(
+        str(j.run.relative_to(tmp_path)) for j in jobs))
+    monkeypatch.setattr(table3, "evaluate", lambda folder, dataset, runs, device: (
+        scored.append((str(folder.relative_to(tmp_path)), sorted(runs))), SimpleNamespace(results={}))[1])
+    monkeypatch.setattr(table3, "table", lambda results: Table([], [], []))
+    table3.run(tmp_path, table3.SIZES["smoke"], "cpu", only=["gamma=0.1/fused", "smooth/xyz"])
+    assert trained == ["runs/smooth/xyz", "runs/gamma=0.1/fused"]
+    assert scored == [("eval/smooth", ["xyz"]), ("eval/gamma=0.1", ["fused"])]
+    assert table3.MODELS == ["smooth/rgb", "smooth/xyz", "smooth/fused", "gamma=0.1/fused", "gamma=0.2/fused",
+                             "gamma=1/fused"]
+    bad = subprocess.run([sys.executable, str(SCRIPT), "--out", str(tmp_path / "t"), "--only", "gamma=0.3/fused"],
+                         capture_output=True, text=True, check=False, timeout=600)
+    assert bad.returncode == 2 and "gamma=0.3/fused" in bad.stderr and bad.stderr.count("\n") == 1
+    assert not (tmp_path / "t").exists()

@@ -33,20 +33,25 @@ def test_int8_file_is_quantized_and_says_how(int8_model: tuple[Path, object], ei
     path, _ = int8_model
     meta = read_onnx_metadata(path)
     q = meta["quantization"]
-    assert meta["dtype"] == "int8" and q["method"] == "minmax" and q["samples"] == 8
+    assert meta["dtype"] == "int8" and q["method"] == "percentile" and q["samples"] == 8
     assert q["split"] == "train" and q["compared_on"] == "train"  # the eight samples have no validation split
     assert q["dataset_fingerprint"] == read_fingerprint(eight_samples)
     graph = onnx.load(str(path)).graph
     ops = [n.op_type for n in graph.node]
     convs = [n for n in graph.node if n.op_type == "Conv"]
     assert ops.count("QuantizeLinear") > 20 and ops.count("DequantizeLinear") > 20
-    # every convolution's weight is int8 behind a DequantizeLinear, except the three head outputs' (float32)
+    # every convolution's weight is int8 behind a DequantizeLinear, except the input's and the three head
+    # outputs' (float32); the residual additions run in float32 (each adds its block's float LeakyReLU output;
+    # with every operator quantized both of an Add's inputs are dequantized int8)
     producer = {o: n for n in graph.node for o in n.output}
-    float_weight = [c.name for c in convs if producer.get(c.input[1]) is None
+    float_weight = [c for c in convs if producer.get(c.input[1]) is None
                     or producer[c.input[1]].op_type != "DequantizeLinear"]
-    assert sorted(float_weight) == sorted(q["float32_nodes"]) and len(float_weight) == 3
+    assert sorted(c.name for c in float_weight) == sorted(q["float32_nodes"]) and len(float_weight) == 4
+    assert sum("images" in c.input for c in float_weight) == 1
     int8_weights = [t for t in graph.initializer if t.data_type == onnx.TensorProto.INT8]
-    assert len(int8_weights) >= len(convs) - 3
+    assert len(int8_weights) >= len(convs) - 4
+    adds = [n for n in graph.node if n.op_type == "Add" and n.name.startswith("/model/backbone")]
+    assert adds and all(any(producer[i].op_type == "LeakyRelu" for i in n.input if i in producer) for n in adds)
 
 
 def read_fingerprint(dataset: Path) -> str:
@@ -129,3 +134,31 @@ def test_default_int8_file_sits_beside_the_checkpoint_without_replacing_float32(
     assert read_onnx_metadata(fp32)["dtype"] == "float32" and read_onnx_metadata(int8)["dtype"] == "int8"
     x = np.random.default_rng(0).random((1, 6, *read_onnx_metadata(fp32)["imgsz"][::-1]), np.float32)
     assert load_runner(int8).decoded(torch.from_numpy(x)).shape == load_runner(fp32).decoded(torch.from_numpy(x)).shape
+
+
+def test_percentile_on_a_constant_tensor_says_to_use_minmax(tmp_path: Path) -> None:
+    """A first convolution of tiny weights and a bias of 1 makes the second's input 1 to within a few float32
+    steps: numpy cannot cut that range into the calibrator's 2048 bins."""
+    from fusion_train.checkpoint import save_checkpoint
+    from fusion_train.config import ModelConfig
+    from fusion_train.data import Normalization
+    from fusion_train.model import build_model
+
+    from fusion_data.errors import StateError
+
+    cfg = ModelConfig(name="nano", width=0.125, depth=0.1)
+    torch.manual_seed(0)
+    state = build_model(cfg, "fused", 1).eval().state_dict()
+    first = next(k for k, v in state.items() if v.ndim == 4)
+    state[first].fill_(1e-8)
+    bias = next(k for k in state if k.endswith("bias") and k.startswith(first.rsplit(".", 2)[0]))
+    state[bias].fill_(1.0)
+    ckpt = tmp_path / "zero.pt"
+    save_checkpoint(ckpt, {"model": cfg.model_dump(mode="json"), "modality": "fused", "classes": ["target"],
+                           "normalization": Normalization().to_dict(), "anchors": [list(a) for a in cfg.anchors],
+                           "imgsz": [96, 64], "state_dict": state})
+    x = np.random.default_rng(0).random((1, 6, 64, 96), np.float32)
+    with pytest.raises(StateError, match="constant .* use --calibration minmax"):
+        export(ckpt, "onnx", tmp_path / "m.onnx", int8=Int8Request(None, method="percentile", inputs=(x,)))
+    assert not (tmp_path / "m.onnx").exists()
+    assert export(ckpt, "onnx", tmp_path / "m.onnx", int8=Int8Request(None, method="minmax", inputs=(x,))).int8

@@ -9,19 +9,27 @@ How: ONNX Runtime's static quantization (``onnxruntime.quantization``):
 
 - the float32 file of :func:`fusion_train.export.export` is pre-processed
   (shape inference and graph folding, ``quant_pre_process``);
-- activation ranges are calibrated (min-max, or a percentile of their
-  histogram) on samples of the dataset's training split, prepared exactly as
-  ``fusion eval`` prepares its inputs, spread evenly over the split so every
-  lighting subset is in them;
+- activation ranges are calibrated on samples of the dataset's training
+  split, prepared exactly as ``fusion eval`` prepares its inputs, spread
+  evenly over the split so every lighting subset is in them; by default as
+  the 0.001-99.999 percentiles of each tensor's histogram (``percentile``),
+  or as its minimum and maximum (``minmax``);
 - weights are int8 per output channel, activations uint8 per tensor (ONNX
   Runtime's U8S8, the fast path on x86), in the QDQ format, which ONNX
   Runtime fuses into integer kernels and other runtimes read too;
-- the network's body (every node the heads' output convolutions depend on:
-  convolutions, activations, residual additions, concatenations,
-  up-sampling) is quantized; the three 1x1 output convolutions of the heads
-  and the decoding stay float32: the heads' raw outputs are exponentiated
-  into box sizes, where 256 levels would cost whole pixels, and the decoded
-  coordinates span the whole image; both are a small part of the time.
+- the convolutions of the network's body (every node the heads' output
+  convolutions depend on) are quantized; the activations, residual
+  additions, concatenations and up-sampling between them run in float32,
+  and so do the first convolution, which reads the input (256 levels over
+  XYZ channels that span tens of metres would be steps of centimetres), the
+  three 1x1 output convolutions of the heads (their raw outputs are
+  exponentiated into box sizes) and the decoding.
+
+Why these choices: measured on the demo's models (BENCHMARKS.md, *int8
+accuracy*): with every operator quantized, or with min-max ranges, the
+LiDAR-only model loses half its mAP; convolutions only with percentile
+ranges keep every model within about 4 points of float32, at about 2x the
+float32 speed instead of 3x.
 
 The caller compares the result with the float32 file on held-out samples
 (:func:`agreement`) and reports it; ``fusion eval`` of the int8 file is the
@@ -32,6 +40,8 @@ eval`` there.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -47,12 +57,12 @@ from fusion_data.errors import ConfigError, StateError
 
 #: Calibration methods: name -> ONNX Runtime's CalibrationMethod member.
 METHODS = {"minmax": "MinMax", "percentile": "Percentile"}
-DEFAULT_METHOD = "minmax"
+DEFAULT_METHOD = "percentile"
 #: Samples of the training split the ranges are calibrated on, and held-out validation samples compared.
 CALIBRATION_SAMPLES = 64
 CHECK_SAMPLES = 16
-#: Operators quantized (the rest of the graph stays float32).
-QUANTIZED_OPS = ("Conv", "LeakyRelu", "Add", "Concat", "Resize", "MaxPool")
+#: Operators quantized (the rest of the graph stays float32): the convolutions only (see the module docstring).
+QUANTIZED_OPS = ("Conv",)
 #: Detections compared by :func:`agreement`: ``fusion detect``'s score threshold and NMS, IoU for a match.
 AGREE_CONF, AGREE_NMS, AGREE_IOU = 0.25, 0.45, 0.5
 
@@ -87,10 +97,10 @@ def sample_inputs(dataset: str | Path, split: str, n: int, modality: str, norm: 
     return [data[i][0].numpy()[None] for i in range(len(data))]
 
 
-def network_parts(path: Path, raw_outputs: Sequence[str]) -> tuple[list[str], list[str]]:
-    """(head convolutions, body nodes) of an exported graph: the Conv nodes that produce the raw head outputs
-    (through Identity and Cast nodes), and every node those convolutions depend on. What is neither is the
-    decoding."""
+def network_parts(path: Path, raw_outputs: Sequence[str]) -> tuple[list[str], list[str], list[str]]:
+    """(head convolutions, input convolutions, body nodes) of an exported graph: the Conv nodes that produce
+    the raw head outputs (through Identity and Cast nodes), the Conv nodes that read the input ``images``, and
+    every other node the head convolutions depend on. What is none of them is the decoding."""
     import onnx
 
     graph = onnx.load(str(path)).graph
@@ -109,17 +119,19 @@ def network_parts(path: Path, raw_outputs: Sequence[str]) -> tuple[list[str], li
         if node is not None and node.name not in body:
             body[node.name] = None
             todo.extend(node.input)
-    return [h.name for h in heads], list(body)
+    first = [n.name for n in graph.node if n.op_type == "Conv" and "images" in n.input]
+    return [h.name for h in heads], first, [name for name in body if name not in first]
 
 
 def quantize(fp32: Path, out: Path, inputs: Sequence[np.ndarray], raw_outputs: Sequence[str],
              method: str = DEFAULT_METHOD) -> list[str]:
     """Write the int8 QDQ model of the float32 ONNX file ``fp32`` to ``out``, calibrated on ``inputs``;
-    returns the convolutions kept float32 (the heads' outputs).
+    returns the convolutions kept float32 (the input's and the heads' outputs).
 
     Raises:
         ConfigError: an unknown calibration method.
-        StateError: the graph's head convolutions are not where the export puts them.
+        StateError: the graph's head convolutions are not where the export puts them; a percentile
+            calibration meets a tensor that is constant over the samples.
     """
     import onnxruntime.quantization as ortq
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -138,15 +150,23 @@ def quantize(fp32: Path, out: Path, inputs: Sequence[np.ndarray], raw_outputs: S
     with tempfile.TemporaryDirectory(prefix="fusion-int8-") as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)  # symbolic: fails on the decoding
-        heads, body = network_parts(pre, raw_outputs)
+        heads, first, body = network_parts(pre, raw_outputs)
         if len(heads) != len(raw_outputs):
             raise StateError(f"{fp32}: found {len(heads)} head convolutions for the {len(raw_outputs)} raw outputs "
                              f"{', '.join(raw_outputs)}; nothing quantized")
-        ortq.quantize_static(str(pre), str(out), Reader(), quant_format=ortq.QuantFormat.QDQ, per_channel=True,
-                             activation_type=ortq.QuantType.QUInt8, weight_type=ortq.QuantType.QInt8,
-                             op_types_to_quantize=list(QUANTIZED_OPS), nodes_to_quantize=body,
-                             calibrate_method=getattr(ortq.CalibrationMethod, METHODS[method]))
-    return heads
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # the percentile calibrator prints its settings
+                ortq.quantize_static(str(pre), str(out), Reader(), quant_format=ortq.QuantFormat.QDQ,
+                                     per_channel=True, activation_type=ortq.QuantType.QUInt8,
+                                     weight_type=ortq.QuantType.QInt8, op_types_to_quantize=list(QUANTIZED_OPS),
+                                     nodes_to_quantize=body,
+                                     calibrate_method=getattr(ortq.CalibrationMethod, METHODS[method]))
+        except ValueError as err:  # numpy's histogram of a tensor that is constant over every sample
+            if method != "percentile" or "bins" not in str(err):
+                raise
+            raise StateError(f"{fp32}: a tensor is constant over the {len(inputs)} calibration samples, so it "
+                             "has no percentile histogram; use --calibration minmax or more samples") from err
+    return [*first, *heads]
 
 
 @dataclass(frozen=True)
