@@ -47,7 +47,7 @@ from fusion_train.data import Normalization
 from fusion_train.decode import DETECTION_COLUMNS
 from fusion_train.detectors import DEFAULT_ARCHITECTURE, architectures, detector_of, get_detector
 from fusion_train.detectors.base import DECODED_COLUMNS, Detector
-from fusion_train.quantize import CALIBRATION_SAMPLES, DEFAULT_METHOD, Agreement, Calibration
+from fusion_train.quantize import CALIBRATION_SAMPLES, DEFAULT_METHOD, QUANTIZED_OPS, Agreement, Calibration
 from torch import nn
 
 from fusion_data.dataset.reader import Dataset
@@ -104,6 +104,7 @@ class Int8Request:
     samples: int = CALIBRATION_SAMPLES
     method: str = DEFAULT_METHOD
     inputs: tuple[np.ndarray, ...] = ()  # (1, C, H, W) float32 inputs, used where ``dataset`` is None
+    ops: tuple[str, ...] = QUANTIZED_OPS  # operator types quantized in the network's body
 
     def calibration(self, modality: str, norm: Normalization, imgsz: tuple[int, int]
                     ) -> tuple[list[np.ndarray], list[np.ndarray], Calibration]:
@@ -227,7 +228,7 @@ def _quantize(req: _Request, path: Path, meta: dict) -> Agreement:
     qpath = path.with_name(path.name + ".int8")
     try:
         raw = [n for n in meta["outputs"] if n != "detections"]
-        excluded = q.quantize(path, qpath, calib, raw, req.int8.method)
+        excluded = q.quantize(path, qpath, calib, raw, req.int8.method, req.int8.ops)
         meta.update(dtype="int8", quantization=record.to_dict(excluded))
         _set_metadata(qpath, meta)
         fp32, int8 = _onnx_session(path), _onnx_session(qpath)

@@ -124,9 +124,10 @@ def network_parts(path: Path, raw_outputs: Sequence[str]) -> tuple[list[str], li
 
 
 def quantize(fp32: Path, out: Path, inputs: Sequence[np.ndarray], raw_outputs: Sequence[str],
-             method: str = DEFAULT_METHOD) -> list[str]:
+             method: str = DEFAULT_METHOD, ops: Sequence[str] = QUANTIZED_OPS) -> list[str]:
     """Write the int8 QDQ model of the float32 ONNX file ``fp32`` to ``out``, calibrated on ``inputs``;
-    returns the convolutions kept float32 (the input's and the heads' outputs).
+    returns the convolutions kept float32 (the input's and the heads' outputs). ``ops``: the operator types
+    quantized in the body (:data:`QUANTIZED_OPS`; ``benchmarks/int8_variants.py`` measures others).
 
     Raises:
         ConfigError: an unknown calibration method.
@@ -158,7 +159,7 @@ def quantize(fp32: Path, out: Path, inputs: Sequence[np.ndarray], raw_outputs: S
             with contextlib.redirect_stdout(io.StringIO()):  # the percentile calibrator prints its settings
                 ortq.quantize_static(str(pre), str(out), Reader(), quant_format=ortq.QuantFormat.QDQ,
                                      per_channel=True, activation_type=ortq.QuantType.QUInt8,
-                                     weight_type=ortq.QuantType.QInt8, op_types_to_quantize=list(QUANTIZED_OPS),
+                                     weight_type=ortq.QuantType.QInt8, op_types_to_quantize=list(ops),
                                      nodes_to_quantize=body,
                                      calibrate_method=getattr(ortq.CalibrationMethod, METHODS[method]))
         except ValueError as err:  # numpy's histogram of a tensor that is constant over every sample
