@@ -1,7 +1,7 @@
 """What int8 quantization costs, variant by variant: mAP-50 of trained models and the full model's speed.
 
-    python benchmarks/int8_variants.py --dataset runs/demo-seed4/dataset \
-        --models runs/demo-seed4/runs/fused/best.pt,runs/demo-seed4/runs/xyz/best.pt [--speed] [--out /tmp/int8]
+    python benchmarks/int8_variants.py [--dataset runs/demo-seed4/dataset \
+        --models runs/demo-seed4/runs/fused/best.pt,runs/demo-seed4/runs/xyz/best.pt] [--speed] [--out /tmp/int8]
 
 For every variant (the operator types quantized in the network's body and the calibration method; the
 first is ``fusion export --int8``'s default) each model is exported as int8, calibrated on 64 training
@@ -92,13 +92,16 @@ def speed(out: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, required=True)
-    parser.add_argument("--models", required=True, help="checkpoints, comma separated")
+    parser.add_argument("--dataset", type=Path)
+    parser.add_argument("--models", default="", help="checkpoints, comma separated (none: --speed only)")
     parser.add_argument("--speed", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("/tmp/int8-variants"))
     args = parser.parse_args()
+    if args.models and args.dataset is None:
+        parser.error("--models needs --dataset")
     args.out.mkdir(parents=True, exist_ok=True)
-    accuracy([Path(m) for m in args.models.split(",")], args.dataset, args.out)
+    if args.models:
+        accuracy([Path(m) for m in args.models.split(",")], args.dataset, args.out)
     if args.speed:
         speed(args.out)
 
