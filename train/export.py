@@ -24,6 +24,10 @@ size, normalisation, anchors, strides, output names and shapes, opset, and
 the training dataset's identity as the checkpoint records it (its image
 size and build settings, not its folder).
 
+``int8`` (``fusion export --int8 DATASET``) quantizes the checked float32 ONNX
+graph with ONNX Runtime, calibrated on the dataset (:mod:`fusion_train.quantize`),
+and reports how the int8 file's detections agree with float32's.
+
 ONNX uses PyTorch's TorchScript-based exporter, which writes the opset asked
 for; the dynamo exporter may silently write another (it stays at 18). The
 file's declared opset is checked after export, ``onnx.checker`` runs, and
@@ -355,8 +359,8 @@ def _export_onnx(wrapper: ExportedDetector, example: torch.Tensor, path: Path, o
         raise StateError(f"the exporter wrote opset {declared}, not the {opset} asked for; nothing written")
     _declare_fixed_dims(proto, meta["output_shapes"], axes)
     onnx.checker.check_model(proto)
+    _put_metadata(proto, meta)
     onnx.save(proto, str(path))
-    _set_metadata(path, meta)
 
 
 def _declare_fixed_dims(proto: object, shapes: dict[str, list], axes: dict[str, dict[int, str]]) -> None:
@@ -391,15 +395,20 @@ def _decoded_rows(session: object, x: np.ndarray, req: _Request, meta: dict) -> 
     return detector.decode(raw, anchors, len(meta["classes"]))[0]
 
 
+def _put_metadata(proto: object, meta: dict) -> None:
+    """``meta`` as the ONNX model's metadata_props, replacing what it had (JSON for what is not a string)."""
+    del proto.metadata_props[:]  # type: ignore[attr-defined]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()  # type: ignore[attr-defined]
+        entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
+
+
 def _set_metadata(path: Path, meta: dict) -> None:
-    """Write ``meta`` as the ONNX file's metadata_props (replacing what it had)."""
+    """Rewrite the ONNX file ``path`` with ``meta`` as its metadata (the quantized file's)."""
     import onnx
 
     proto = onnx.load(str(path))
-    del proto.metadata_props[:]
-    for key, value in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value if isinstance(value, str) else json.dumps(value)
+    _put_metadata(proto, meta)
     onnx.save(proto, str(path))
 
 
