@@ -453,6 +453,7 @@ def export_(
 ) -> None:
     """A checkpoint as ONNX or TorchScript, with its metadata; parity with PyTorch is checked before writing."""
     from fusion_train.export import Int8Request, export
+    from fusion_train.quantize import AGREE_CONF, AGREE_IOU
     from fusion_train.trainer import resolve_device
 
     request = None if int8 is None else Int8Request(int8, calibration_samples, calibration)
@@ -470,7 +471,8 @@ def export_(
         a, q = summary.int8, m["quantization"]
         _say(f"int8: {q['method']} ranges of {q['samples']} training samples; on {a.samples} {q['compared_on']} "
              "samples "
-             f"it finds {a.matched} of float32's {a.detections} detections (score > 0.25, IoU >= 0.5), "
+             f"it finds {a.matched} of float32's {a.detections} detections (score > {AGREE_CONF:g}, IoU >= "
+             f"{AGREE_IOU:g}), "
              f"{a.extra} others, scores within {a.max_score_diff:.3f}; fusion eval measures its mAP")
 
 

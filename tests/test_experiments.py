@@ -50,6 +50,16 @@ def _table3():
     return module
 
 
+def _stub_stages(table3, monkeypatch) -> None:
+    """Synthesis and builds that do nothing: each build's dataset is its folder."""
+    from types import SimpleNamespace
+
+    monkeypatch.setattr(table3, "synthesise", lambda folder, preset: SimpleNamespace(recordings=(),
+                                                                                       describe=lambda: ""))
+    monkeypatch.setattr(table3, "build", lambda folder, preset, recordings: SimpleNamespace(
+        path=folder, describe=lambda: ""))
+
+
 def test_seeds_train_every_model_per_seed_in_its_own_folders_and_average_the_cells(tmp_path: Path,
                                                                                   monkeypatch) -> None:
     from types import SimpleNamespace
@@ -58,10 +68,7 @@ def test_seeds_train_every_model_per_seed_in_its_own_folders_and_average_the_cel
 
     table3 = _table3()
     trained, scored = [], []
-    monkeypatch.setattr(table3, "synthesise", lambda folder, preset: SimpleNamespace(recordings=(),
-                                                                                       describe=lambda: ""))
-    monkeypatch.setattr(table3, "build", lambda folder, preset, recordings: SimpleNamespace(
-        path=folder, describe=lambda: ""))
+    _stub_stages(table3, monkeypatch)
     monkeypatch.setattr(table3, "train_jobs", lambda jobs, model_cfg, cfg, *rest: trained.append(
         (cfg.seed, sorted(str(j.run.relative_to(tmp_path)) for j in jobs))))
 
@@ -91,10 +98,7 @@ def test_only_trains_and_scores_the_models_it_names(tmp_path: Path, monkeypatch)
 
     table3 = _table3()
     trained, scored = [], []
-    monkeypatch.setattr(table3, "synthesise", lambda folder, preset: SimpleNamespace(recordings=(),
-                                                                                       describe=lambda: ""))
-    monkeypatch.setattr(table3, "build", lambda folder, preset, recordings: SimpleNamespace(
-        path=folder, describe=lambda: ""))
+    _stub_stages(table3, monkeypatch)
     monkeypatch.setattr(table3, "train_jobs", lambda jobs, *rest: trained.extend(
         str(j.run.relative_to(tmp_path)) for j in jobs))
     monkeypatch.setattr(table3, "evaluate", lambda folder, dataset, runs, device: (

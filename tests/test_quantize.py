@@ -158,7 +158,7 @@ def test_percentile_on_a_constant_tensor_says_to_use_minmax(tmp_path: Path) -> N
                            "normalization": Normalization().to_dict(), "anchors": [list(a) for a in cfg.anchors],
                            "imgsz": [96, 64], "state_dict": state})
     x = np.random.default_rng(0).random((1, 6, 64, 96), np.float32)
-    with pytest.raises(StateError, match="constant .* use --calibration minmax"):
+    with pytest.raises(StateError, match=r"constant .* use --calibration minmax"):
         export(ckpt, "onnx", tmp_path / "m.onnx", int8=Int8Request(None, method="percentile", inputs=(x,)))
     assert not (tmp_path / "m.onnx").exists()
     assert export(ckpt, "onnx", tmp_path / "m.onnx", int8=Int8Request(None, method="minmax", inputs=(x,))).int8

@@ -121,8 +121,8 @@ class Int8Request:
                                                                      "given inputs", None)
         ds = Dataset(self.dataset)
         held_split = next(s for s in ("val", "test", "train") if s == "train" or ds.select(split=s))
-        calib = sample_inputs(self.dataset, "train", self.samples, modality, norm, imgsz)
-        held = sample_inputs(self.dataset, held_split, CHECK_SAMPLES, modality, norm, imgsz)
+        calib = sample_inputs(ds, "train", self.samples, modality, norm, imgsz)
+        held = sample_inputs(ds, held_split, CHECK_SAMPLES, modality, norm, imgsz)
         return calib, held, Calibration(self.method, len(calib), "train", held_split, ds.meta.get("fingerprint"))
 
 
@@ -266,14 +266,13 @@ def _request(checkpoint: Path, fmt: str, out: str | Path | None, imgsz: tuple[in
 
 def _check_int8(fmt: str, half: bool, int8: Int8Request) -> None:
     """``--int8`` quantizes ONNX float32 graphs, on a readable dataset, with a known method."""
-    from fusion_train.quantize import METHODS
+    from fusion_train.quantize import check_method
 
     if fmt != "onnx" or half:
         raise ConfigError("--int8: quantization writes ONNX from the float32 graph (use --format onnx, no --half)")
     if int8.samples < 1:
         raise ConfigError(f"--calibration-samples {int8.samples}: at least 1")
-    if int8.method not in METHODS:
-        raise ConfigError(f"--calibration {int8.method!r}: expected one of {', '.join(METHODS)}")
+    check_method(int8.method)
     if int8.dataset is None and not int8.inputs:
         raise ConfigError("--int8: no dataset to calibrate on")
     if int8.dataset is not None:

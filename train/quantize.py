@@ -83,14 +83,19 @@ class Calibration:
                 "dataset_fingerprint": self.dataset_fingerprint, "float32_nodes": list(float32_nodes)}
 
 
-def sample_inputs(dataset: str | Path, split: str, n: int, modality: str, norm: Normalization,
+def check_method(method: str) -> None:
+    """Raises ConfigError for a calibration method not in :data:`METHODS`."""
+    if method not in METHODS:
+        raise ConfigError(f"--calibration {method!r}: expected one of {', '.join(METHODS)}")
+
+
+def sample_inputs(ds: Dataset, split: str, n: int, modality: str, norm: Normalization,
                   imgsz: tuple[int, int]) -> list[np.ndarray]:
     """``n`` network inputs (1, C, H, W) float32 of a split, evenly spaced over it, as ``fusion eval`` makes them.
 
     Raises:
-        InputError: the dataset is unreadable or the split has no samples.
+        InputError: the split has no samples.
     """
-    ds = Dataset(dataset)
     rows = read_split(ds, split)
     picked = [rows[int(i)] for i in np.unique(np.linspace(0, len(rows) - 1, min(n, len(rows))).round())]
     data = DetectionDataset(ds, picked, modality, norm, imgsz)
@@ -137,8 +142,7 @@ def quantize(fp32: Path, out: Path, inputs: Sequence[np.ndarray], raw_outputs: S
     import onnxruntime.quantization as ortq
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    if method not in METHODS:
-        raise ConfigError(f"--calibration {method!r}: expected one of {', '.join(METHODS)}")
+    check_method(method)
 
     class Reader(ortq.CalibrationDataReader):
         def __init__(self) -> None:
