@@ -3,10 +3,10 @@
 Every variant trains on the default demo's recordings (the same world, seeds
 and test split as ``fusion demo``) at the demo's budget (nano model,
 320x192, 16 epochs, Adam) and changes one thing: the accumulation k, the
-augmentations, or what a zoom does to XYZ. Each (variant, seed) trains the
-chosen modalities side by side and scores them on the test split; one row per
-model goes to OUT/study.csv (appended as runs finish) and the whole table to
-OUT/study.md.
+augmentations, what a zoom does to XYZ, the anchors or the loss. Each
+(variant, seed) trains the chosen modalities side by side and scores them on
+the test split; one row per model goes to OUT/study.csv (appended as runs
+finish) and the whole table to OUT/study.md.
 
     python experiments/recipe_study.py --out runs/study --variants k40-flip,k40-flip-zoom --seeds 0,1 \\
         [--modalities xyz,fused] [--recordings runs/demo/recordings] [--device auto]
@@ -29,7 +29,7 @@ from fusion_eval.results import read_results
 from fusion_eval.rows import ROWS
 from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
 from fusion_pipeline.stages import build, evaluate, synthesise
-from fusion_train.config import Modality
+from fusion_train.config import LossConfig, Modality
 from fusion_train.pool import TrainJob, sigterm_raises, train_jobs
 from fusion_train.trainer import resolve_device
 
@@ -39,17 +39,21 @@ from fusion_data.errors import FusionError, Interrupted
 _OFF = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
 _FLIP = {"hflip": 0.5}
 _ZOOM = {"scale": 0.25, "translate": 0.1}
+#: The default demo's augmentation (flips, zooms without shift that move the scene in range).
+_RANGE = {**_FLIP, "scale": 0.25, "xyz_zoom": "range"}
 #: An average of the weights over about two epochs (200 steps of the demo's 1664), ramped up over the first 100.
 _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 
 
 class Variant(NamedTuple):
-    """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings."""
+    """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings,
+    where the anchors come from (``config`` or ``auto``, k-means)."""
 
     k: int
     augment: dict[str, Any]
     tests: str
     train: dict[str, Any] = {}  # noqa: RUF012 - a NamedTuple default, never changed
+    anchors: str = "config"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -69,6 +73,17 @@ VARIANTS: dict[str, Variant] = {
     "k40-flip-ema": Variant(40, _FLIP, "flips; validation and test with an average of the weights (EMA)", _EMA),
     "k40-flip-camdrop-ema": Variant(40, {**_FLIP, "camera_dropout": 0.25}, "flips, dark-camera samples and EMA",
                                     _EMA),
+    "k40-range-auto-anchors": Variant(40, _RANGE, "the range-zoom recipe with k-means anchors (10-24 x 5-12 px)",
+                                      anchors="auto"),
+    "k40-range-iou": Variant(40, _RANGE, "the range-zoom recipe; every anchor with shape IoU > 0.213 trains",
+                             {"loss": LossConfig(iou_thresh=0.213)}),
+    "k40-range-auto-anchors-iou": Variant(40, _RANGE, "k-means anchors and every anchor with shape IoU > 0.213",
+                                          {"loss": LossConfig(iou_thresh=0.213)}, "auto"),
+    "k40-range-camdrop": Variant(40, {**_RANGE, "camera_dropout": 0.25},
+                                 "the range-zoom recipe; a quarter of the fused model's samples with a dark camera"),
+    "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
+                                   "the range-zoom recipe; a fifth of the fused model's samples without camera, "
+                                   "a fifth without LiDAR"),
 }
 COLUMNS = ["variant", "k", "seed", "modality", "best_val", *ROWS, "epochs", "seconds"]
 
@@ -122,7 +137,7 @@ def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities
     synthesised = synthesise(recordings, load_preset("default"))
     dataset = build(out / "datasets" / f"k{preset.k}", preset, synthesised.recordings).path
     folder = out / "runs" / variant / f"seed{seed}"
-    jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m) for m in todo]
+    jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m, VARIANTS[variant].anchors) for m in todo]
     model_cfg, cfg = train_settings(preset)
     results = train_jobs(jobs, model_cfg, cfg.model_copy(update={"seed": seed, **settings}), device, False, say)
     scored = evaluate(out / "eval" / variant / f"seed{seed}", dataset, {j.modality: j.run for j in jobs},

@@ -49,6 +49,8 @@ class DemoPreset(StrictModel):
     gamma: float = Field(0.1, gt=0)
     augment: dict[str, float | str] = Field(default_factory=dict, description="Augmentations that differ from the "
                                       "training config's defaults.")
+    loss: dict[str, float | str] = Field(default_factory=dict, description="Loss options that differ from the "
+                                         "training config's defaults (the reference's).")
     layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
     track_seconds: float = Field(12.0, gt=0, description="Length of each of Table IV's four flights, which "
                                  "fusion detect runs with the fused model.")
@@ -71,13 +73,14 @@ class DemoPreset(StrictModel):
     def _known_augmentations(cls, v: dict[str, float | str]) -> dict[str, float | str]:
         from fusion_train.config import AugmentConfig
 
-        try:
-            AugmentConfig.model_validate(v)
-        except ValidationError as err:
-            problems = "; ".join(f"{e['loc'][0]}: " + ("unknown augmentation" if e["type"] == "extra_forbidden"
-                                                        else e["msg"]) for e in err.errors())
-            raise _invalid(f"{problems} (augmentations: {', '.join(AugmentConfig.model_fields)})") from err
-        return v
+        return _checked_options(AugmentConfig, v, "augmentation")
+
+    @field_validator("loss")
+    @classmethod
+    def _known_loss_options(cls, v: dict[str, float | str]) -> dict[str, float | str]:
+        from fusion_train.config import LossConfig
+
+        return _checked_options(LossConfig, v, "loss option")
 
     @field_validator("layouts")
     @classmethod
@@ -90,6 +93,18 @@ class DemoPreset(StrictModel):
     def replace(self, **changes: Any) -> DemoPreset:
         """A copy with ``changes``, validated as a loaded preset is."""
         return validate(DemoPreset, {**self.model_dump(), **changes}, f"preset {self.name}")
+
+
+def _checked_options(model: type[StrictModel], v: dict[str, float | str], what: str) -> dict[str, float | str]:
+    """``v`` when it is a valid partial ``model`` (a block of the training config), else one error naming each
+    problem and the ``what`` s there are."""
+    try:
+        model.model_validate(v)
+    except ValidationError as err:
+        problems = "; ".join(f"{e['loc'][0]}: " + (f"unknown {what}" if e["type"] == "extra_forbidden" else e["msg"])
+                             for e in err.errors())
+        raise _invalid(f"{problems} ({what}s: {', '.join(model.model_fields)})") from err
+    return v
 
 
 def _invalid(message: str) -> PydanticCustomError:
@@ -107,11 +122,12 @@ def train_settings(preset: DemoPreset) -> tuple[ModelConfig, TrainConfig]:
 
     SGD gets darknet's long warm-up and step schedule, Adam a short warm-up and a cosine schedule.
     """
-    from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
+    from fusion_train.config import AugmentConfig, LossConfig, ModelConfig, TrainConfig
 
     sgd = preset.optimizer == "sgd"
     model_cfg = load_model(ModelConfig, resolve_preset("model", preset.model))
     cfg = TrainConfig(epochs=preset.epochs, batch=preset.batch, imgsz=preset.imgsz, optimizer=preset.optimizer,
                       lr=preset.lr, burn_in=1000 if sgd else 50, schedule="step" if sgd else "cosine",
-                      val_every=preset.val_every, augment=AugmentConfig(**preset.augment), seed=preset.seed)
+                      val_every=preset.val_every, augment=AugmentConfig(**preset.augment),
+                      loss=LossConfig(**preset.loss), seed=preset.seed)
     return model_cfg, cfg

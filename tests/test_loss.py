@@ -315,6 +315,62 @@ def test_box_at_the_right_and_bottom_edges_stays_in_the_grid() -> None:
     assert float(g[0, 8, 7, 7]) == pytest.approx(-0.5)
 
 
+def _positive_cells(outs: list[torch.Tensor]) -> set[tuple[int, int, int, int]]:
+    """(head, local anchor, j, i) of every objectness gradient below 0: the positives (target 1)."""
+    cells = set()
+    for h, o in enumerate(outs):
+        g = o.grad[0].view(3, 10, *o.shape[2:])[:, 8]
+        cells |= {(h, k, j, i) for k, j, i in (g < 0).nonzero().tolist()}
+    return cells
+
+
+@pytest.mark.parametrize("thresh, n_positives", [(0.213, 2), (0.54, 1), (0.9, 1)])
+def test_iou_thresh_adds_every_anchor_above_it(thresh: float, n_positives: int) -> None:
+    # 20 x 30 has shape IoU 0.56 with anchor 1 (14x24), 0.52 with anchor 2 (27x43), 0.12 with anchor 0 (7x10):
+    # each one above the threshold is a positive at the cell of the centre, the best always
+    hw, cx, cy, wh = (256, 256), 100.0, 60.0, (20.0, 30.0)
+    outs = leaf(make_raw(1, hw))
+    loss = GaussianYoloLoss(torch.tensor(ANCHORS), 1, LossConfig(iou_thresh=thresh))
+    loss(outs, torch.tensor([[0, 0, cx, cy, *wh]]), hw).total.backward()
+    ious = [centred_iou(wh, a) for a in ANCHORS]
+    expected = {locate(a, cx, cy) for a in range(9) if ious[a] > thresh or a == brute_best_anchor(*wh)}
+    assert len(expected) == n_positives
+    assert _positive_cells(outs) == expected
+
+
+def test_iou_thresh_spans_heads_and_one_keeps_the_best_only() -> None:
+    # 30 x 60 overlaps anchors 2 (27x43, stride 8) and 3 (32x97, stride 16) above 0.5: two heads train on it
+    hw, cx, cy, wh = (256, 256), 120.0, 90.0, (30.0, 60.0)
+    assert centred_iou(wh, ANCHORS[2]) > 0.5 and centred_iou(wh, ANCHORS[3]) > 0.5
+    targets = torch.tensor([[0, 0, cx, cy, *wh]])
+    both = leaf(make_raw(1, hw))
+    GaussianYoloLoss(torch.tensor(ANCHORS), 1, LossConfig(iou_thresh=0.5))(both, targets, hw).total.backward()
+    assert _positive_cells(both) == {locate(2, cx, cy), locate(3, cx, cy)}
+    best = leaf(make_raw(1, hw))
+    GaussianYoloLoss(torch.tensor(ANCHORS), 1, LossConfig(iou_thresh=1.0))(best, targets, hw).total.backward()
+    assert _positive_cells(best) == {locate(brute_best_anchor(*wh), cx, cy)}
+
+
+def test_iou_thresh_positive_terms_equal_a_box_of_each_anchor_alone() -> None:
+    # the loss with two matched anchors is the sum of the box and class terms each gives as the only positive
+    hw, cx, cy, wh = (256, 256), 120.0, 90.0, (30.0, 60.0)
+    targets = torch.tensor([[0, 0, cx, cy, *wh]])
+    outs = make_raw(1, hw)
+    two = GaussianYoloLoss(torch.tensor(ANCHORS), 1, LossConfig(iou_thresh=0.5))(outs, targets, hw)
+    singles = []
+    for keep in (2, 3):  # anchors far from every other shape, so that the kept one is the best and only match
+        far = [a if i == keep else (1000.0 + i, 1.0) for i, a in enumerate(ANCHORS)]
+        singles.append(GaussianYoloLoss(torch.tensor(far), 1)(outs, targets, hw))
+    assert val(two.box) == pytest.approx(sum(val(p.box) for p in singles), rel=1e-6)
+    assert val(two.cls) == pytest.approx(sum(val(p.cls) for p in singles), rel=1e-6)
+
+
+def test_iou_thresh_must_be_in_zero_one() -> None:
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="iou_thresh"):
+            LossConfig(iou_thresh=bad)
+
+
 # --- the ignore rule -----------------------------------------------------------------------------------------
 
 IGN_HW = (256, 256)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 from fusion_pipeline.preset import DemoPreset, load_preset, train_settings
+from fusion_train.config import LossConfig
 
 from fusion_data.errors import ConfigError
 
@@ -17,16 +18,17 @@ ALL_LAYOUTS = ["field", "street", "forest", "hangar"]
 EARLIER = {
     "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.0}, "k": 10, "model": "nano",
               "imgsz": [128, 96], "epochs": 2, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 2,
-              "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "layouts": ["field"],
+              "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "loss": {}, "layouts": ["field"],
               "track_seconds": 1.5},
     "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
                 "imgsz": [320, 192], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
                 "method": "discretized", "gamma": 0.1,
-                "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"}, "layouts": ALL_LAYOUTS,
-                "track_seconds": 12.0},
+                "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"}, "loss": {},
+                "layouts": ALL_LAYOUTS, "track_seconds": 12.0},
     "full": {"name": "full", "seconds": {"train": 120.0, "val": 30.0, "test": 40.0}, "k": 40, "model": "full",
              "imgsz": [512, 512], "epochs": 100, "batch": 16, "lr": 0.001, "optimizer": "sgd", "val_every": 1,
-             "method": "discretized", "gamma": 0.1, "augment": {}, "layouts": ALL_LAYOUTS, "track_seconds": 12.0},
+             "method": "discretized", "gamma": 0.1, "augment": {}, "loss": {}, "layouts": ALL_LAYOUTS,
+             "track_seconds": 12.0},
 }
 
 
@@ -72,6 +74,8 @@ def test_an_unknown_preset_name_lists_the_shipped_ones() -> None:
     ({"seconds": {"train": 1.0, "val": 0.0, "test": 1.0}}, "seconds: recording seconds must be positive"),
     ({"augment": {"hflp": 1.0}}, "augment: hflp: unknown augmentation"),
     ({"augment": {"hue": 3.0}}, "augment: hue: Input should be less than or equal to 0.5"),
+    ({"loss": {"iou_tresh": 0.2}}, "loss: iou_tresh: unknown loss option"),
+    ({"loss": {"iou_thresh": 0.0}}, "loss: iou_thresh: Input should be greater than 0"),
     ({"layouts": ["moon"]}, "layouts: unknown layout 'moon'"),
     ({"layouts": []}, "layouts: "),
     ({"epochs": 0}, "epochs: Input should be greater than or equal to 1"),
@@ -89,3 +93,9 @@ def test_a_preset_is_frozen_and_replace_makes_a_changed_copy() -> None:
     assert isinstance(longer, DemoPreset)
     with pytest.raises(ValueError, match="frozen"):
         quick.epochs = 4
+
+
+def test_the_loss_block_reaches_the_training_config() -> None:
+    _, cfg = train_settings(load_preset("quick").replace(loss={"iou_thresh": 0.3}))
+    assert cfg.loss.iou_thresh == 0.3
+    assert cfg.loss.ignore_thresh == LossConfig().ignore_thresh  # the rest keeps the defaults

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
 import signal
@@ -173,6 +174,10 @@ def test_auto_anchors_fit_the_labels(small_dataset: Path, tmp_path: Path) -> Non
     ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
     areas = [w * h for w, h in ckpt["anchors"]]
     assert areas == sorted(areas) and ckpt["model"]["anchors"] == [list(a) for a in ckpt["anchors"]]
+    # the test data's boxes are of one scale: the anchors span less than the heads' strides (8 to 32), and the
+    # run says so
+    assert math.sqrt(areas[-1] / areas[0]) < 4
+    assert any(n.startswith("warning: these anchors span a factor") for n in summary.notes)
 
 
 def test_an_existing_run_is_not_overwritten(small_dataset: Path, tmp_path: Path) -> None:

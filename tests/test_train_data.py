@@ -589,6 +589,33 @@ def test_camera_dropout_darkens_the_fused_image_and_keeps_xyz_targets_and_paddin
     assert torch.equal(rgb[(0, 2)][0], train_set(flat, "rgb")[0][0])  # a vision-only model keeps its camera
 
 
+def test_lidar_dropout_empties_the_fused_xyz_and_keeps_rgb_and_targets(flat):
+    plain = train_set(flat, "fused")
+    empty = train_set(flat, "fused", AugmentConfig(**{**NO_AUG, "lidar_dropout": 1.0}))
+    for i in range(len(plain)):
+        x, t, _ = plain[i]
+        ex, et, _ = empty[(i, 2)]
+        np.testing.assert_array_equal(ex[:3].numpy(), x[:3].numpy())  # RGB as without it
+        np.testing.assert_array_equal(ex[3:].numpy(), 0.0)  # XYZ: no data anywhere (as the padding)
+        torch.testing.assert_close(et, t)
+    xyz = train_set(flat, "xyz", AugmentConfig(**{**NO_AUG, "lidar_dropout": 1.0}))
+    assert torch.equal(xyz[(0, 2)][0], train_set(flat, "xyz")[0][0])  # a LiDAR-only model keeps its LiDAR
+
+
+def test_camera_and_lidar_dropout_never_empty_one_sample_twice(flat):
+    both = train_set(flat, "fused", AugmentConfig(**{**NO_AUG, "camera_dropout": 0.5, "lidar_dropout": 0.5}))
+    seen = set()
+    for e in range(8):
+        for i in range(len(both)):
+            x = both[(i, e)][0]
+            dark, empty = bool((x[:3, 8:56] == 0).all()), bool((x[3:] == 0).all())
+            assert dark != empty  # 0.5 + 0.5: every sample loses exactly one
+            seen.add(dark)
+    assert seen == {True, False}
+    with pytest.raises(ValueError, match="exceeds 1"):
+        AugmentConfig(camera_dropout=0.6, lidar_dropout=0.5)
+
+
 def test_mosaic_range_zoom_moves_each_quadrant_by_its_own_scale():
     """Each quadrant shows its sample at a smaller scale than the whole canvas would: farther away, so its X
     (range) grows by the ratio of the two letterbox scales, and Y and Z stay."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fusion_train.anchors import kmeans_anchors, mean_best_iou
+from fusion_train.anchors import kmeans_anchors, mean_best_iou, size_span
 from fusion_train.metrics import all_point_ap, match_class, mean_ap
 
 from fusion_data.errors import InputError
@@ -327,3 +327,9 @@ def test_kmeans_needs_nine_distinct_sizes():
     with pytest.raises(InputError):  # a zero-sized box does not count
         kmeans_anchors(np.vstack([wh, [[0, 10]]]))
     assert kmeans_anchors(np.vstack([wh, [[500, 500]]])).shape == (9, 2)
+
+
+def test_size_span_is_the_ratio_of_the_largest_to_the_smallest_anchor_size():
+    # sizes sqrt(w h): 20, 10, 40 (the order of the rows does not matter)
+    assert size_span(np.array([[20.0, 20.0], [5.0, 20.0], [80.0, 20.0]])) == pytest.approx(4.0)
+    assert size_span(np.array([[7.0, 7.0]] * 9)) == 1.0

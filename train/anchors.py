@@ -67,3 +67,14 @@ def _lloyd(wh: np.ndarray, centroids: np.ndarray, iterations: int) -> np.ndarray
 def mean_best_iou(wh: np.ndarray, anchors: np.ndarray) -> float:
     """Mean over boxes of the IoU with their best anchor (how well the anchors fit)."""
     return float(_shape_iou(np.asarray(wh, np.float64).reshape(-1, 2), np.asarray(anchors, np.float64)).max(1).mean())
+
+
+#: The strides of the first and last output head differ by this factor (8 and 32): anchors spanning less
+#: divide one scale of boxes among heads made for different scales.
+HEAD_SCALE_SPAN = 4.0
+
+
+def size_span(anchors: np.ndarray) -> float:
+    """Largest over smallest anchor size (the square root of the area): how many scales the anchors cover."""
+    sizes = np.sqrt(np.asarray(anchors, np.float64).reshape(-1, 2).prod(1))
+    return float(sizes.max() / sizes.min())

@@ -71,6 +71,9 @@ class LossConfig(StrictModel):
     uc_normalizer: float = Field(1.0, ge=0, description="Scale of the sigma (uncertainty) gradient.")
     obj_normalizer: float = Field(1.0, ge=0, description="Scale of the objectness term.")
     ignore_thresh: float = Field(0.5, ge=0, le=1, description="Negatives whose best IoU exceeds this are ignored.")
+    iou_thresh: float = Field(1.0, gt=0, le=1, description="Besides the best anchor, every anchor whose shape IoU "
+                              "with a box exceeds this trains on it (AlexeyAB's iou_thresh; 1: the best only, as "
+                              "the reference).")
 
 
 class AugmentConfig(StrictModel):
@@ -88,9 +91,19 @@ class AugmentConfig(StrictModel):
                                   "a camera that sees nothing (RGB black before the letterbox, as in complete "
                                   "darkness), so that it also learns to find the target from XYZ alone (modality "
                                   "dropout).")
+    lidar_dropout: float = Field(0.0, ge=0, le=1, description="Probability that a fused model's sample shows a "
+                                 "LiDAR that returned nothing (XYZ without data), so that it also learns to find "
+                                 "the target from RGB alone; never together with camera_dropout on one sample.")
     xyz_zoom: Literal["keep", "range"] = Field(
         "keep", description="What a zoom does to XYZ: keep: coordinates keep their values (a bigger target at the "
         "same range); range: the scene as if at 1/zoom its range (X, forward, divided by the zoom; Y and Z kept).")
+
+    @model_validator(mode="after")
+    def _one_modality_dropped_at_most(self) -> AugmentConfig:
+        if self.camera_dropout + self.lidar_dropout > 1:
+            raise ValueError(f"camera_dropout {self.camera_dropout} + lidar_dropout {self.lidar_dropout} exceeds 1 "
+                             "(a sample loses one modality at most)")
+        return self
 
 
 class TrainConfig(StrictModel):

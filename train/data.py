@@ -227,12 +227,17 @@ class DetectionDataset(torch.utils.data.Dataset):
 
     def _augmented_raw(self, index: int, rng: np.random.Generator,
                      cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """A sample at the dataset's size, maybe mirrored, and for a fused model maybe with a dark camera."""
+        """A sample at the dataset's size, maybe mirrored, and for a fused model maybe with a dark camera or an
+        empty LiDAR."""
         bgr, png, boxes = self._raw(index)
         if cfg.hflip and rng.random() < cfg.hflip:
             bgr, png, boxes = augment.hflip(bgr, png, boxes)
-        if self.modality == "fused" and cfg.camera_dropout and rng.random() < cfg.camera_dropout:
-            bgr = np.zeros_like(bgr)  # a camera that sees nothing; the warp that follows adds the padding
+        if self.modality == "fused" and (cfg.camera_dropout or cfg.lidar_dropout):
+            u = rng.random()  # one draw: a sample loses at most one modality
+            if u < cfg.camera_dropout:
+                bgr = np.zeros_like(bgr)  # a camera that sees nothing; the warp that follows adds the padding
+            elif u < cfg.camera_dropout + cfg.lidar_dropout:
+                png = np.zeros_like(png)  # a LiDAR that returned nothing: every pixel without data
         return bgr, png, boxes
 
 

@@ -3,7 +3,11 @@
 Targets: one row per ground-truth box, ``(image index, class, cx, cy, w, h)``
 in input pixels. Per box, the best of the nine anchors by shape IoU (both
 boxes centred) is responsible if it belongs to the head's mask, at the cell
-holding the box centre. Terms, summed and divided by the batch size (darknet
+holding the box centre. With ``iou_thresh`` below 1 (AlexeyAB's option;
+YOLOv4 uses 0.213), every other anchor whose shape IoU with the box exceeds
+it is responsible too, in its own head at the cell of the centre: a box
+between two similar anchors then trains both instead of one chosen by a
+pixel of size. Terms, summed and divided by the batch size (darknet
 sums deltas over the batch and divides the learning rate by it):
 
 - box: for each coordinate of a responsible anchor, the Gaussian negative
@@ -134,13 +138,13 @@ class GaussianYoloLoss:
         batch = outputs[0].shape[0]
         anchors = self.anchors.to(device)
         targets = targets.to(device, torch.float32)
-        best_anchor = wh_iou(targets[:, 4:6], anchors).argmax(1) if len(targets) else targets.new_zeros(0).long()
+        matches = self._matches(targets, anchors)
         box_loss = obj_loss = cls_loss = torch.zeros((), device=device)
         for raw, mask in zip(outputs, MASKS, strict=True):
             head = self._head(raw, anchors[list(mask)], input_hw)
             obj_target = torch.zeros_like(head.p[..., 8])
             obj_weight = self._ignore_weights(head, targets, batch)
-            found = self._responsible(head, targets, best_anchor, mask)
+            found = self._responsible(head, targets, matches, mask)
             if found is not None:
                 box, cls = self._positive_terms(head, found)
                 box_loss, cls_loss = box_loss + box, cls_loss + cls
@@ -177,21 +181,27 @@ class GaussianYoloLoss:
                     obj_weight[b].view(-1)[best > self.config.ignore_thresh] = 0.0
         return obj_weight
 
+    def _matches(self, targets: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """(T, 9) booleans: the anchors each truth trains, its best by shape IoU and, with ``iou_thresh`` below
+        1, every other anchor whose shape IoU with it exceeds the threshold (AlexeyAB's rule)."""
+        if not len(targets):
+            return torch.zeros((0, len(anchors)), dtype=torch.bool, device=targets.device)
+        iou = wh_iou(targets[:, 4:6], anchors)
+        matches = F.one_hot(iou.argmax(1), len(anchors)).bool()
+        if self.config.iou_thresh < 1.0:
+            matches |= iou > self.config.iou_thresh
+        return matches
+
     @staticmethod
-    def _responsible(head: _Head, targets: torch.Tensor, best_anchor: torch.Tensor,
+    def _responsible(head: _Head, targets: torch.Tensor, matches: torch.Tensor,
                      mask: tuple[int, ...]) -> _Positives | None:
-        """The truths whose best anchor belongs to this head, at the cell of their centre (None: no such truth)."""
+        """The (truth, anchor) pairs of ``matches`` whose anchor belongs to this head, at the cell of the truth's
+        centre (None: no such pair)."""
         _, na, gh, gw, _ = head.p.shape
-        in_mask = torch.zeros(len(best_anchor), dtype=torch.bool, device=targets.device)
-        local = torch.full_like(best_anchor, -1)
-        for k, a in enumerate(mask):
-            hit = best_anchor == a
-            in_mask |= hit
-            local[hit] = k
-        t = targets[in_mask]
+        truth_idx, a_idx = matches[:, list(mask)].nonzero(as_tuple=True)  # in the truths' order
+        t = targets[truth_idx]
         if not len(t):
             return None
-        a_idx = local[in_mask]
         b_idx = t[:, 0].long()
         gxf, gyf = t[:, 2] / head.sx, t[:, 3] / head.sy
         i = gxf.long().clamp(0, gw - 1)

@@ -35,12 +35,14 @@ STOP_GRACE_S = 30.0
 
 @dataclass(frozen=True)
 class TrainJob:
-    """One model to train: a name for the terminal, its dataset, modality and run folder."""
+    """One model to train: a name for the terminal, its dataset, modality and run folder, and where its anchors
+    come from (``config``: the model config's; ``auto``: k-means on the training labels)."""
 
     name: str
     dataset: Path
     modality: Modality
     run: Path
+    anchors: str = "config"
 
 
 @dataclass(frozen=True)
@@ -159,7 +161,7 @@ def _train_one(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: 
     from fusion_train.trainer import train
 
     return train(job.dataset, job.modality, model_cfg, cfg, job.run, device=device,
-                 resume=(job.run / "last.pt").is_file(), progress=progress, say=lambda _: None)
+                 resume=(job.run / "last.pt").is_file(), anchors=job.anchors, progress=progress, say=lambda _: None)
 
 
 def _train_in_worker(job: TrainJob, model_cfg: ModelConfig, cfg: TrainConfig, device: str) -> TrainSummary:

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from fusion_train.anchors import HEAD_SCALE_SPAN, size_span
 from fusion_train.checkpoint import Checkpoint, CheckpointMeta, fit_weights, read_checkpoint, save_checkpoint
 from fusion_train.config import MODALITY_CHANNELS, Modality, ModelConfig, TrainConfig
 from fusion_train.data import DetectionDataset
@@ -322,6 +323,13 @@ class Trainer:
                 raise ConfigError(f"--anchors auto: architecture {model_cfg.architecture} uses no anchors")
             anchors, fit = self.data.anchors(self.cfg.imgsz, k, self.cfg.seed)
             self.notes.append(f"anchors from k-means on the training labels: mean best IoU {fit:.3f}")
+            span = size_span(np.array(anchors))
+            if span < HEAD_SCALE_SPAN:
+                self.notes.append(f"warning: these anchors span a factor {span:.1f} in size, "
+                                  f"less than the output heads' strides ({HEAD_SCALE_SPAN:.0f}): the three heads "
+                                  "divide one scale of boxes between them, which trained far worse than the "
+                                  "model config's anchors on the demo's 10-24 px targets (docs/detector.md); "
+                                  "--anchors config may do better")
             model_cfg = model_cfg.model_copy(update={"anchors": [(a[0], a[1]) for a in anchors]})
         return CheckpointMeta(model_cfg, self.modality, tuple(self.data.ds.classes), norm, self.cfg.imgsz)
 
