@@ -1,4 +1,4 @@
-# About 18 minutes on a 2-core CPU (commit b85e243): the nano model at 320x192 in all four scene layouts.
+# 12-20 minutes on a 2-core CPU (12.3 min at commit fb71fc7): the nano model at 320x192 in all four scene layouts.
 name: default
 # Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
 # 2.2 s per test recording, of which k = 40 scans at 100 Hz (the paper's 400 ms) leave 1.3 s and 1.8 s of
