@@ -325,11 +325,11 @@ class Trainer:
             self.notes.append(f"anchors from k-means on the training labels: mean best IoU {fit:.3f}")
             span = size_span(np.array(anchors))
             if span < HEAD_SCALE_SPAN:
-                self.notes.append(f"warning: these anchors span a factor {span:.1f} in size, "
-                                  f"less than the output heads' strides ({HEAD_SCALE_SPAN:.0f}): the three heads "
-                                  "divide one scale of boxes between them, which trained far worse than the "
-                                  "model config's anchors on the demo's 10-24 px targets (docs/detector.md); "
-                                  "--anchors config may do better")
+                self.notes.append(f"warning: these anchors span a factor {span:.1f} in size, less than the factor "
+                                  f"{HEAD_SCALE_SPAN:.0f} between the output heads' strides (8 to 32 px): the three "
+                                  "heads divide one scale of boxes between them, which trained far worse than the "
+                                  "model config's anchors on the demo's 10-24 px targets (docs/commands.md, "
+                                  "fusion train); --anchors config may do better")
             model_cfg = model_cfg.model_copy(update={"anchors": [(a[0], a[1]) for a in anchors]})
         return CheckpointMeta(model_cfg, self.modality, tuple(self.data.ds.classes), norm, self.cfg.imgsz)
 
