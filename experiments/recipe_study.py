@@ -85,6 +85,8 @@ VARIANTS: dict[str, Variant] = {
                                  "pixels)", {"imgsz": (416, 256)}),
     "k40-range-416x256-e10": Variant(40, _RANGE, "416x256 in 10 epochs (about the demo's training time)",
                                      {"imgsz": (416, 256), "epochs": 10}),
+    "k40-range-384x224": Variant(40, _RANGE, "the range-zoom recipe at 384x224 (targets 1.2x larger, 1.4x the "
+                                 "pixels)", {"imgsz": (384, 224)}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
                                    "the range-zoom recipe; a fifth of the fused model's samples without camera, "
                                    "a fifth without LiDAR"),
