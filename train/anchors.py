@@ -69,11 +69,6 @@ def mean_best_iou(wh: np.ndarray, anchors: np.ndarray) -> float:
     return float(_shape_iou(np.asarray(wh, np.float64).reshape(-1, 2), np.asarray(anchors, np.float64)).max(1).mean())
 
 
-#: The strides of the first and last output head differ by this factor (8 and 32): anchors spanning less
-#: divide one scale of boxes among heads made for different scales.
-HEAD_SCALE_SPAN = 4.0
-
-
 def size_span(anchors: np.ndarray) -> float:
     """Largest over smallest anchor size (the square root of the area): how many scales the anchors cover."""
     sizes = np.sqrt(np.asarray(anchors, np.float64).reshape(-1, 2).prod(1))

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from fusion_train.anchors import HEAD_SCALE_SPAN, size_span
+from fusion_train.anchors import size_span
 from fusion_train.checkpoint import Checkpoint, CheckpointMeta, fit_weights, read_checkpoint, save_checkpoint
 from fusion_train.config import MODALITY_CHANNELS, Modality, ModelConfig, TrainConfig
 from fusion_train.data import DetectionDataset
@@ -43,7 +43,7 @@ from fusion_train.detectors import get_detector
 from fusion_train.devices import auto_workers, available_cpus, resolve_device
 from fusion_train.distributed import Dist, init_distributed
 from fusion_train.metrics import mean_ap
-from fusion_train.model import count_parameters
+from fusion_train.model import STRIDES, count_parameters
 from fusion_train.predict import autocast, model_rows, predict, truths
 from fusion_train.rng import rng_state, set_rng_state
 from fusion_train.run_data import Loaders, RunData, make_loaders, unwrap_worker_errors
@@ -323,13 +323,13 @@ class Trainer:
                 raise ConfigError(f"--anchors auto: architecture {model_cfg.architecture} uses no anchors")
             anchors, fit = self.data.anchors(self.cfg.imgsz, k, self.cfg.seed)
             self.notes.append(f"anchors from k-means on the training labels: mean best IoU {fit:.3f}")
-            span = size_span(np.array(anchors))
-            if span < HEAD_SCALE_SPAN:
+            span, heads = size_span(np.array(anchors)), max(STRIDES) / min(STRIDES)
+            if span < heads:  # the heads then divide one scale of boxes between them
                 self.notes.append(f"warning: these anchors span a factor {span:.1f} in size, less than the factor "
-                                  f"{HEAD_SCALE_SPAN:.0f} between the output heads' strides (8 to 32 px): the three "
-                                  "heads divide one scale of boxes between them, which trained far worse than the "
-                                  "model config's anchors on the demo's 10-24 px targets (docs/commands.md, "
-                                  "fusion train); --anchors config may do better")
+                                  f"{heads:.0f} between the output heads' strides ({min(STRIDES)} to "
+                                  f"{max(STRIDES)} px): the three heads divide one scale of boxes between them, "
+                                  "which trained far worse than the model config's anchors on the demo's 10-24 px "
+                                  "targets (docs/commands.md, fusion train); --anchors config may do better")
             model_cfg = model_cfg.model_copy(update={"anchors": [(a[0], a[1]) for a in anchors]})
         return CheckpointMeta(model_cfg, self.modality, tuple(self.data.ds.classes), norm, self.cfg.imgsz)
 
