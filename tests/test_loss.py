@@ -615,3 +615,21 @@ def test_float64_outputs_work() -> None:
     parts = GaussianYoloLoss(torch.tensor(ANCHORS), C)([o.detach().double() for o in outs], targets, HW)
     e = expected_one_box()
     assert val(parts.total) == pytest.approx(e["box"] + e["obj"] + e["cls"], rel=1e-5)
+
+
+@pytest.mark.parametrize("box", ["nll", "nll+giou"])
+def test_loss_is_the_same_for_channels_last_outputs(box: str) -> None:
+    """A model trained in the NHWC layout hands the loss strided head outputs: every term and gradient is the
+    one of the contiguous outputs (the ignore mask and objectness targets are indexed through flat views)."""
+    outs, targets = one_box_case(batch=2, image=1)
+    targets = torch.cat([targets, torch.tensor([[0, 0, 100.0, 30.0, 12.0, 20.0]])])
+    loss = GaussianYoloLoss(REFERENCE_ANCHORS, C, LossConfig(box=box))
+    plain = leaf([o.detach() for o in outs])
+    nhwc = [o.detach().contiguous(memory_format=torch.channels_last).requires_grad_(True) for o in outs]
+    a, b = loss(plain, targets, HW), loss(nhwc, targets, HW)
+    for name in ("total", "box", "obj", "cls"):
+        assert val(getattr(b, name)) == pytest.approx(val(getattr(a, name)), rel=1e-6)
+    a.total.backward()
+    b.total.backward()
+    for p, q in zip(plain, nhwc, strict=True):
+        torch.testing.assert_close(q.grad, p.grad)

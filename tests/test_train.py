@@ -241,6 +241,24 @@ def test_ema_and_cpu_mixed_precision_train_and_resume(small_dataset: Path, tmp_p
     assert [r["epoch"] for r in _log(tmp_path / "run")] == ["1", "2"]
 
 
+def test_channels_last_trains_the_same_model_and_resumes(small_dataset: Path, tmp_path: Path) -> None:
+    """The NHWC layout trains the same network: a plain (contiguous) model loads its checkpoint and predicts
+    what the channels-last model predicts; resuming keeps the layout."""
+    cfg = QUICK.model_copy(update={"channels_last": True})
+    train(small_dataset, "fused", NANO, cfg, tmp_path / "run", say=_quiet)
+    ckpt = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert ckpt["train_config"]["channels_last"] is True
+    plain = _model_of(ckpt).eval()
+    assert all(p.is_contiguous() for p in plain.parameters())
+    nhwc = _model_of(ckpt).to(memory_format=torch.channels_last).eval()
+    x = torch.randn(2, 6, 64, 96)
+    with torch.no_grad():
+        for a, b in zip(plain(x), nhwc(x.contiguous(memory_format=torch.channels_last)), strict=True):
+            torch.testing.assert_close(a, b.contiguous(), rtol=1e-4, atol=1e-4)
+    train(small_dataset, "fused", NANO, cfg, tmp_path / "run", resume=True, epochs=2, say=_quiet)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["epoch"] == 2
+
+
 def test_tensorboard_scalars_or_a_clear_error(small_dataset: Path, tmp_path: Path) -> None:
     try:
         import tensorboard  # noqa: F401

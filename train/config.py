@@ -125,6 +125,9 @@ class TrainConfig(StrictModel):
     ema_ramp: int = Field(2000, ge=1, description="Updates over which the EMA decay ramps up to ema_decay "
                           "(decay x (1 - exp(-updates / ema_ramp)); 2000 as ultralytics, for long runs).")
     amp: Literal["auto", "on", "off"] = Field("auto", description="Mixed precision (auto: on for CUDA).")
+    channels_last: bool = Field(False, description="Train in the channels-last memory layout (NHWC), which "
+                                "oneDNN's CPU convolutions and CUDA's tensor cores run faster; the same model, "
+                                "other rounding.")
     loss: LossConfig = Field(default_factory=LossConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
     workers: int = Field(-1, ge=-1, description="Data-loader processes per training process (-1: automatic).")

@@ -142,7 +142,7 @@ class GaussianYoloLoss:
         box_loss = obj_loss = cls_loss = torch.zeros((), device=device)
         for raw, mask in zip(outputs, MASKS, strict=True):
             head = self._head(raw, anchors[list(mask)], input_hw)
-            obj_target = torch.zeros_like(head.p[..., 8])
+            obj_target = torch.zeros_like(head.p[..., 8], memory_format=torch.contiguous_format)
             obj_weight = self._ignore_weights(head, targets, batch)
             found = self._responsible(head, targets, matches, mask)
             if found is not None:
@@ -167,7 +167,7 @@ class GaussianYoloLoss:
         ``ignore_thresh``, else 1."""
         p, anchor = head.p, head.anchor
         _, na, gh, gw, _ = p.shape
-        obj_weight = torch.ones_like(p[..., 8])
+        obj_weight = torch.ones_like(p[..., 8], memory_format=torch.contiguous_format)  # .view below
         with torch.no_grad():
             gy, gx = torch.meshgrid(torch.arange(gh, device=p.device), torch.arange(gw, device=p.device),
                                     indexing="ij")

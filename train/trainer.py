@@ -224,7 +224,7 @@ class Trainer:
         lr = self.schedule(self.state.iteration)
         for g in self.optimizer.param_groups:
             g["lr"] = lr
-        images = images.to(self.device, non_blocking=True)
+        images = images.to(self.device, non_blocking=True, memory_format=self.layout)
         with autocast(self.device, self.use_amp):
             outputs = self.net(images)
         parts = self.loss_fn(outputs, targets, (int(images.shape[-2]), int(images.shape[-1])))
@@ -342,6 +342,8 @@ class Trainer:
         np.random.seed(cfg.seed % 2**32)
         detector = meta.detector
         self.model = detector.build(meta.model, len(meta.channels), len(meta.classes)).to(self.device)
+        self.layout = torch.channels_last if cfg.channels_last else torch.contiguous_format
+        self.model = self.model.to(memory_format=self.layout)
         if resumed is not None:
             fit_weights(self.model, resumed.payload["state_dict"], resumed.path, meta.model.name)
         elif self.opts.weights is not None:
