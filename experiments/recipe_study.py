@@ -90,6 +90,9 @@ VARIANTS: dict[str, Variant] = {
     "k40-range-416x256-bf16": Variant(40, _RANGE, "416x256 with bf16 autocast and the channels-last layout (about "
                                       "the demo's step time on a CPU with AVX-512 bf16)",
                                       {"imgsz": (416, 256), "amp": "on", "channels_last": True}),
+    "k40-range-416x256-bf16-giou": Variant(40, _RANGE, "416x256, bf16 and channels-last; GIoU on the box means",
+                                           {"imgsz": (416, 256), "amp": "on", "channels_last": True,
+                                            "loss": LossConfig(box="nll+giou")}),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
