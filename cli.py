@@ -652,7 +652,9 @@ def bench_train(
     workers: str = typer.Option("0,1", "--workers", help="Loader processes to time, comma separated."),
     threads: int = typer.Option(2, "--threads", min=1, help="Torch threads."),
     device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
-    amp: bool = typer.Option(False, "--amp", help="Mixed precision for the training steps."),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision for the training steps (bf16 on a CPU)."),
+    channels_last: bool = typer.Option(False, "--channels-last", help="Train in the channels-last memory layout "
+                                       "(the training config's channels_last)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Training images/s per model on random inputs, and the data loader's images/s on a dataset (from disk with
@@ -661,7 +663,7 @@ def bench_train(
 
     counts = _int_list(workers, "--workers", "0,2")
     _print_report(throughput_report(dataset, _names(models), _imgsz(imgsz), batch, steps, counts, threads, device,
-                                    amp, say=_say), as_json)
+                                    amp, say=_say, channels_last=channels_last), as_json)
 
 
 @bench.command("runtime")

@@ -45,6 +45,12 @@ _RANGE = {**_FLIP, "scale": 0.25, "xyz_zoom": "range"}
 _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 
 
+#: What every variant starts from besides k and the augmentations: the default demo's training until its input
+#: grew to 416x256 with bf16, channels-last and GIoU (themselves variants here), so that each variant's rows
+#: keep meaning what they meant when they were measured.
+BASE: dict[str, Any] = {"imgsz": (320, 192), "loss": {}, "amp": "auto", "channels_last": False}
+
+
 class Variant(NamedTuple):
     """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings,
     where the anchors come from (``config`` or ``auto``, k-means)."""
@@ -135,9 +141,9 @@ def main() -> int:
 
 
 def variant_preset(variant: str) -> tuple[DemoPreset, dict[str, Any]]:
-    """The default demo's preset with the variant's k and augmentation, and its other training settings."""
+    """The study's base recipe with the variant's k and augmentation, and its other training settings."""
     v = VARIANTS[variant]
-    return load_preset("default").replace(k=v.k, augment={**_OFF, **v.augment}), v.train
+    return load_preset("default").replace(k=v.k, augment={**_OFF, **v.augment}, **BASE), v.train
 
 
 def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities: list[Modality],

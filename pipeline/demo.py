@@ -18,8 +18,8 @@ A stage whose output is complete is not redone, so a stopped demo continues
 where it stopped; Ctrl-C or SIGTERM raises Interrupted saying what was kept.
 Sizes are the presets of configs/demo (``fusion_pipeline.preset``): ``quick``
 is the smoke path (shows that the chain works, not accuracy); ``default``
-finishes in about 20 minutes on a 2-core CPU with the nano model at
-320x192; ``full`` is the paper's setting (the full model at 512x512, for a GPU).
+finishes in about 14 minutes on a 2-core CPU with AVX-512 BF16 with the nano
+model at 416x256; ``full`` is the paper's setting (the full model at 512x512, for a GPU).
 """
 
 from __future__ import annotations

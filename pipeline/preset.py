@@ -51,6 +51,9 @@ class DemoPreset(StrictModel):
                                       "training config's defaults.")
     loss: dict[str, float | str] = Field(default_factory=dict, description="Loss options that differ from the "
                                          "training config's defaults (the reference's).")
+    amp: Literal["auto", "native", "on", "off"] = Field("auto", description="Mixed precision of training "
+                                                        "(the training config's amp).")
+    channels_last: bool = Field(False, description="Train in the channels-last memory layout.")
     layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
     track_seconds: float = Field(12.0, gt=0, description="Length of each of Table IV's four flights, which "
                                  "fusion detect runs with the fused model.")
@@ -129,5 +132,6 @@ def train_settings(preset: DemoPreset) -> tuple[ModelConfig, TrainConfig]:
     cfg = TrainConfig(epochs=preset.epochs, batch=preset.batch, imgsz=preset.imgsz, optimizer=preset.optimizer,
                       lr=preset.lr, burn_in=1000 if sgd else 50, schedule="step" if sgd else "cosine",
                       val_every=preset.val_every, augment=AugmentConfig(**preset.augment),
-                      loss=LossConfig(**preset.loss), seed=preset.seed)
+                      loss=LossConfig(**preset.loss), amp=preset.amp, channels_last=preset.channels_last,
+                      seed=preset.seed)
     return model_cfg, cfg

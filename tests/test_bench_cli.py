@@ -85,3 +85,16 @@ def test_bench_all_collects_json_and_refuses_unknown_names():
     bad = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "bench", "all", "--only", "speed"],
                          capture_output=True, text=True, check=False)
     assert bad.returncode == 2 and "unknown benchmark 'speed'" in bad.stderr
+
+
+def test_bench_train_times_each_precision_and_layout(small_dataset):
+    """--amp and --channels-last time the trainer's bf16 and NHWC steps, labelled as such, beside the loader."""
+    r = subprocess.run([sys.executable, "-m", "fusion_cli.cli", "bench", "train", str(small_dataset), "--models",
+                        "nano", "--imgsz", "64x32", "--batch", "2", "--steps", "1", "--workers", "0", "--threads",
+                        "1", "--amp", "--channels-last", "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["meta"]["channels_last"] is True and report["meta"]["amp"] is True
+    whats = [row["what"] for row in report["rows"]]
+    assert whats[0] == "train, bf16, channels-last" and all(row["images_per_s"] > 0 for row in report["rows"])
+    assert any(w.startswith("loader") for w in whats)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fusion_train import devices
 from fusion_train.checkpoint import load_checkpoint
 from fusion_train.config import AugmentConfig, ModelConfig, TrainConfig
 from fusion_train.data import DetectionDataset, Normalization
@@ -239,6 +240,26 @@ def test_ema_and_cpu_mixed_precision_train_and_resume(small_dataset: Path, tmp_p
     again = load_checkpoint(tmp_path / "run" / "last.pt")
     assert again["epoch"] == 2 and again["ema_updates"] == again["iteration"]
     assert [r["epoch"] for r in _log(tmp_path / "run")] == ["1", "2"]
+
+
+@pytest.mark.parametrize(("amp", "device", "bf16_cpu", "expected"), [
+    ("auto", "cpu", True, False), ("auto", "cuda", False, True), ("native", "cpu", True, True),
+    ("native", "cpu", False, False), ("native", "cuda", False, True), ("on", "cpu", False, True),
+    ("off", "cuda", True, False)])
+def test_mixed_precision_follows_amp_and_the_cpus_bf16(monkeypatch: pytest.MonkeyPatch, amp: str, device: str,
+                                                       bf16_cpu: bool, expected: bool) -> None:
+    """native turns bf16 on where the CPU computes it in hardware, and only there; auto leaves a CPU in float32."""
+    monkeypatch.setattr(devices, "cpu_has_bf16", lambda: bf16_cpu)
+    assert devices.mixed_precision(TrainConfig(amp=amp), torch.device(device)) is expected
+
+
+def test_cpu_bf16_detection_reads_the_cpu_flags() -> None:
+    """The check agrees with the kernel's CPU flags (Linux), the independent source."""
+    flags = Path("/proc/cpuinfo")
+    if not flags.is_file():
+        pytest.skip("no /proc/cpuinfo")
+    words = set(flags.read_text().split())
+    assert devices.cpu_has_bf16() == bool(words & {"avx512_bf16", "amx_bf16"})
 
 
 def test_channels_last_trains_the_same_model_and_resumes(small_dataset: Path, tmp_path: Path) -> None:

@@ -122,15 +122,18 @@ def onnx_latency(model_cfg: ModelConfig, imgsz: tuple[int, int] = (512, 512), mo
 
 
 def train_throughput(model_cfg: ModelConfig, imgsz: tuple[int, int], batch: int, steps: int = 5, warmup: int = 1,
-                     modality: str = "fused", device: str = "cpu", amp: bool = False) -> ThroughputRow:
-    """Images per second of full optimizer steps on random inputs (median step time)."""
+                     modality: str = "fused", device: str = "cpu", amp: bool = False,
+                     channels_last: bool = False) -> ThroughputRow:
+    """Images per second of full optimizer steps on random inputs (median step time), in the trainer's memory
+    layout for ``channels_last``."""
     dev = torch.device(device)
     w, h = imgsz
-    model = build_model(model_cfg, modality, 1).to(dev).train()
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    model = build_model(model_cfg, modality, 1).to(dev, memory_format=layout).train()
     opt = torch.optim.SGD(model.parameters(), lr=1e-4, momentum=0.9)
     loss_fn = GaussianYoloLoss(model.anchors, 1, LossConfig())
     gen = torch.Generator().manual_seed(0)
-    x = torch.rand(batch, len(MODALITY_CHANNELS[modality]), h, w, generator=gen).to(dev)
+    x = torch.rand(batch, len(MODALITY_CHANNELS[modality]), h, w, generator=gen).to(dev, memory_format=layout)
     n = 3 * batch
     centres = torch.rand(n, 2, generator=gen) * torch.tensor([w, h])
     sizes = 8 + torch.rand(n, 2, generator=gen) * 64
@@ -148,7 +151,9 @@ def train_throughput(model_cfg: ModelConfig, imgsz: tuple[int, int], batch: int,
             torch.cuda.synchronize()
 
     times = _timed(step, steps, warmup)
-    return ThroughputRow("train", model_cfg.name, imgsz, batch, batch / statistics.median(times), steps)
+    what = "train" + (", bf16" if amp and dev.type == "cpu" else ", amp" if amp else "") + (
+        ", channels-last" if channels_last else "")
+    return ThroughputRow(what, model_cfg.name, imgsz, batch, batch / statistics.median(times), steps)
 
 
 def loader_throughput(dataset: str | Path, imgsz: tuple[int, int], batch: int, workers: int,
@@ -199,7 +204,7 @@ def format_throughput_table(rows: list[ThroughputRow]) -> str:
     lines = ["| what | model | input | batch | images/s |", "|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.what} | {r.model} | {r.imgsz[0]}x{r.imgsz[1]} | {r.batch} | {r.images_per_s:.2f} |")
-    trains = [r for r in rows if r.what == "train"]
+    trains = [r for r in rows if r.what.startswith("train")]
     ratios = [f"{loader.what} delivers {loader.images_per_s / t.images_per_s:.1f}x what {t.model} training "
               f"at {t.imgsz[0]}x{t.imgsz[1]} consumes" for loader in rows if loader.what.startswith("loader")
               for t in trains]
@@ -251,7 +256,7 @@ def synthetic_dataset(folder: Path, say: Callable[[str], None] | None = None) ->
 def throughput_report(dataset: Path | None = None, models: Sequence[str] = ("nano", "full"),
                       imgsz: tuple[int, int] = (512, 512), batch: int = 4, steps: int = 3,
                       workers: Sequence[int] = (0, 1), threads: int = 2, device: str = "cpu", amp: bool = False,
-                      say: Callable[[str], None] | None = None) -> BenchReport:
+                      say: Callable[[str], None] | None = None, channels_last: bool = False) -> BenchReport:
     """``fusion bench train``: training images/s per model on random inputs, and the loader's images/s on
     ``dataset`` (default: :func:`synthetic_dataset` in a temporary folder) per worker count and from memory."""
     import tempfile
@@ -260,12 +265,14 @@ def throughput_report(dataset: Path | None = None, models: Sequence[str] = ("nan
 
     torch.set_num_threads(threads)
     dev = resolve_device(device)
-    rows = [train_throughput(_model_config(m), imgsz, batch, steps, device=dev, amp=amp) for m in models]
+    rows = [train_throughput(_model_config(m), imgsz, batch, steps, device=dev, amp=amp, channels_last=channels_last)
+            for m in models]
     with tempfile.TemporaryDirectory() as tmp:
         data = dataset if dataset is not None else synthetic_dataset(Path(tmp), say)
         rows += [loader_throughput(data, imgsz, batch, w) for w in workers]
         rows.append(loader_throughput(data, imgsz, batch, 0, cached=True))
-    return BenchReport({"threads": threads, "steps": steps, "device": device, "amp": amp}, rows, [
+    return BenchReport({"threads": threads, "steps": steps, "device": device, "amp": amp,
+                        "channels_last": channels_last}, rows, [
         f"training steps (forward, loss, backward, SGD) on random inputs, {device}, {threads} threads, "
         f"median of {steps}; loader: augmented training batches from {data.name}",
         format_throughput_table(rows)])

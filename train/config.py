@@ -124,7 +124,10 @@ class TrainConfig(StrictModel):
     ema_decay: float = Field(0.9999, gt=0, lt=1)
     ema_ramp: int = Field(2000, ge=1, description="Updates over which the EMA decay ramps up to ema_decay "
                           "(decay x (1 - exp(-updates / ema_ramp)); 2000 as ultralytics, for long runs).")
-    amp: Literal["auto", "on", "off"] = Field("auto", description="Mixed precision (auto: on for CUDA).")
+    amp: Literal["auto", "native", "on", "off"] = Field(
+        "auto", description="Mixed precision (bf16 on a CPU, fp16 or bf16 on CUDA). auto: on for CUDA; native: on "
+        "for CUDA and for a CPU that computes bf16 in hardware (AVX-512 BF16 or AMX), where it is faster; on: "
+        "everywhere (an emulated bf16 is slower than float32).")
     channels_last: bool = Field(False, description="Train in the channels-last memory layout (NHWC), which "
                                 "oneDNN's CPU convolutions and CUDA's tensor cores run faster; the same model, "
                                 "other rounding.")

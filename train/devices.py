@@ -8,7 +8,7 @@ from fusion_train.config import TrainConfig
 from fusion_data.errors import ConfigError
 from fusion_data.processes import usable_cpus as available_cpus
 
-__all__ = ["auto_workers", "available_cpus", "resolve_device"]
+__all__ = ["auto_workers", "available_cpus", "mixed_precision", "resolve_device"]
 
 
 def auto_workers(cfg: TrainConfig, device: torch.device, world: int) -> int:
@@ -19,6 +19,20 @@ def auto_workers(cfg: TrainConfig, device: torch.device, world: int) -> int:
     if device.type == "cuda":
         return max(1, min(8, per - 1))
     return 0 if per <= 2 else min(4, per // 2)
+
+
+def mixed_precision(cfg: TrainConfig, device: torch.device) -> bool:
+    """Whether a run on ``device`` trains with autocast, by ``cfg.amp`` (see :class:`TrainConfig`)."""
+    if cfg.amp in ("on", "off"):
+        return cfg.amp == "on"
+    return device.type == "cuda" or (cfg.amp == "native" and device.type == "cpu" and cpu_has_bf16())
+
+
+def cpu_has_bf16() -> bool:
+    """The CPU computes bf16 in hardware (AVX-512 BF16 or AMX tiles), so bf16 autocast runs faster than float32
+    there; an emulated bf16 runs slower."""
+    checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(check is not None and check() for check in checks)
 
 
 def resolve_device(device: str) -> str:

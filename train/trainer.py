@@ -40,7 +40,7 @@ from fusion_train.checkpoint import Checkpoint, CheckpointMeta, fit_weights, rea
 from fusion_train.config import MODALITY_CHANNELS, Modality, ModelConfig, TrainConfig
 from fusion_train.data import DetectionDataset
 from fusion_train.detectors import get_detector
-from fusion_train.devices import auto_workers, available_cpus, resolve_device
+from fusion_train.devices import auto_workers, available_cpus, mixed_precision, resolve_device
 from fusion_train.distributed import Dist, init_distributed
 from fusion_train.metrics import mean_ap
 from fusion_train.model import STRIDES, count_parameters
@@ -354,7 +354,7 @@ class Trainer:
         self.state.total = cfg.epochs * len(self.loaders.train)
         self.schedule = Schedule(cfg, self.state.total, self.state.burn_in)
         self.state.burn_in = self.schedule.burn_in
-        self.use_amp = cfg.amp == "on" or (cfg.amp == "auto" and self.device.type == "cuda")
+        self.use_amp = mixed_precision(cfg, self.device)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp and self.device.type == "cuda"
                                            and not torch.cuda.is_bf16_supported())
         self.optimizer = make_optimizer(self.model, cfg)

@@ -1,4 +1,5 @@
-# 12-20 minutes on a 2-core CPU (12.3 min at commit fb71fc7): the nano model at 320x192 in all four scene layouts.
+# About 14 minutes on a 2-core CPU with AVX-512 BF16 (twice as long without bf16 in hardware): the nano model at
+# 416x256 in all four scene layouts.
 name: default
 # Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
 # 2.2 s per test recording, of which k = 40 scans at 100 Hz (the paper's 400 ms) leave 1.3 s and 1.8 s of
@@ -6,7 +7,11 @@ name: default
 seconds: {train: 27.2, val: 6.8, test: 8.8}
 k: 40
 model: nano
-imgsz: [320, 192]
+# 416x256 (targets of 13-31 x 7-16 px), bf16 where the CPU computes it in hardware, the channels-last layout, and
+# GIoU on the box means: the input size and GIoU mended the fused model's low-light boxes, which missed IoU 0.5
+# at 320x192; bf16 and channels-last train the larger input in the time float32 trained 320x192
+# (EXPERIMENTS.md, "A larger input in the same time, and GIoU").
+imgsz: [416, 256]
 epochs: 16
 batch: 8
 lr: 0.002
@@ -19,4 +24,7 @@ gamma: 0.1
 # "The training recipe"): flips took LiDAR-only from 6.5 to 63-69 % test SUM (k = 40, two seeds), and the range
 # zoom took fused from 55 to 63 % (one seed).
 augment: {hflip: 0.5, scale: 0.25, translate: 0.0, hue: 0.0, saturation: 1.0, exposure: 1.0, xyz_zoom: range}
+loss: {box: nll+giou}
+amp: native
+channels_last: true
 layouts: [field, street, forest, hangar]
