@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ParamSpec, Protocol, TypeVar
 
-from fusion_pipeline.preset import DemoPreset
+from fusion_pipeline.preset import DemoPreset, trains_mixed
 from fusion_pipeline.report import write_report
 from fusion_pipeline.stages import build, evaluate, synthesise, track, train
 from fusion_train.pool import Say, sigterm_raises
@@ -132,9 +132,11 @@ def run_demo(out: str | Path, preset: DemoPreset, device: str = "cpu", progress:
 
 
 def banner(preset: DemoPreset, device: str, out: Path) -> str:
-    """The line a demo starts with: its preset, model, input, epochs, device and folder."""
+    """The line a demo starts with: its preset, model, input, epochs, device (with bf16 where its training runs in
+    it: ``amp: native`` decides by the CPU) and folder."""
     return (f"fusion demo ({preset.name}, seed {preset.seed}): {preset.model} model, "
-            f"{preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, {device}; report in {out}")
+            f"{preset.imgsz[0]}x{preset.imgsz[1]}, {preset.epochs} epochs, {device}"
+            f"{' bf16' if device == 'cpu' and trains_mixed(preset, device) else ''}; report in {out}")
 
 
 def claim_folder(out: Path, preset: DemoPreset) -> None:

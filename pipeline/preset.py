@@ -135,3 +135,11 @@ def train_settings(preset: DemoPreset) -> tuple[ModelConfig, TrainConfig]:
                       loss=LossConfig(**preset.loss), amp=preset.amp, channels_last=preset.channels_last,
                       seed=preset.seed)
     return model_cfg, cfg
+
+
+def trains_mixed(preset: DemoPreset, device: str) -> bool:
+    """Whether the preset's models train with mixed precision on ``device`` (``amp: native`` asks the CPU)."""
+    import torch
+    from fusion_train.devices import mixed_precision
+
+    return mixed_precision(train_settings(preset)[1], torch.device(device))

@@ -116,6 +116,8 @@ def _settings(preset: DemoPreset, counts: dict[Subset, dict[str, int]]) -> list[
              "best checkpoint by val mAP-50 evaluated on test"),
             "- augmentation (over the training config's defaults): "
             + (", ".join(f"{k} {v}" for k, v in p.augment.items()) or "the defaults"),
+            "- loss (over the reference's): " + (", ".join(f"{k} {v}" for k, v in p.loss.items()) or "the reference's")
+            + f"; mixed precision: amp {p.amp}; memory layout: {'channels-last' if p.channels_last else 'contiguous'}",
             f"- seed: {p.seed} (`fusion demo --seed N` draws another world and training seed)"]
 
 

@@ -96,6 +96,8 @@ def _check_quick_demo(out: Path, r: subprocess.CompletedProcess) -> None:
     assert "total" in r.stdout
     readme = (out / "README.md").read_text()
     assert "| GL-D+SUM |" in readme and "## Settings" in readme and "## Time per stage" in readme
+    assert ("- loss (over the reference's): the reference's; mixed precision: amp auto; memory layout: contiguous"
+            in readme)
     assert (out / "preview.png").is_file() and (out / "table.tex").is_file()
     assert all(f"(eval/fused/examples/{s}_best_" in readme for s in ("GL", "LL", "CD", "GL-D"))
     assert "## Table IV" in readme and all(f"(table4/{f}.png)" in readme for f in ("LF-GL", "SF-LL", "CF-GL", "CF-CD"))
@@ -180,6 +182,17 @@ def test_claim_folder_refuses_a_broken_marker_and_a_file_as_the_folder(tmp_path:
 def test_banner_names_preset_model_input_epochs_device_and_folder() -> None:
     line = demo.banner(load_preset("quick"), "cpu", Path("runs/x"))
     assert line == "fusion demo (quick, seed 0): nano model, 128x96, 2 epochs, cpu; report in runs/x"
+
+
+@pytest.mark.parametrize("bf16_cpu", [True, False])
+def test_banner_says_bf16_where_amp_native_finds_it_in_the_cpu(monkeypatch, bf16_cpu: bool) -> None:
+    from fusion_train import devices
+
+    monkeypatch.setattr(devices, "cpu_has_bf16", lambda: bf16_cpu)
+    line = demo.banner(load_preset("default"), "cpu", Path("runs/x"))
+    assert line == ("fusion demo (default, seed 0): nano model, 416x256, 16 epochs, cpu"
+                    + (" bf16" if bf16_cpu else "") + "; report in runs/x")
+    assert "bf16" not in demo.banner(load_preset("quick"), "cpu", Path("runs/x"))  # amp auto: float32 on a CPU
 
 
 @pytest.mark.parametrize(("args", "folder", "seed"), [((), "runs/demo", 0), (("--seed", "3"), "runs/demo-seed3", 3),
