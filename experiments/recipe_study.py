@@ -99,6 +99,10 @@ VARIANTS: dict[str, Variant] = {
     "k40-range-416x256-bf16-giou": Variant(40, _RANGE, "416x256, bf16 and channels-last; GIoU on the box means",
                                            {"imgsz": (416, 256), "amp": "on", "channels_last": True,
                                             "loss": LossConfig(box="nll+giou")}),
+    "k40-range-416x256-fp32-giou": Variant(40, _RANGE, "the default demo on a CPU without bf16 in hardware: "
+                                           "416x256, float32, channels-last, GIoU",
+                                           {"imgsz": (416, 256), "amp": "off", "channels_last": True,
+                                            "loss": LossConfig(box="nll+giou")}),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
