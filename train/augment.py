@@ -51,11 +51,8 @@ def hflip(bgr: np.ndarray, xyz: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarr
     """Mirror the scene left-right: columns reversed, LiDAR y negated, boxes mirrored."""
     width = bgr.shape[1]
     xyz = cv2.flip(xyz, 1)  # as xyz[:, ::-1].copy(), 15x faster
-    if xyz.dtype == np.uint16:
-        # -y is 65536 - v in the encoding: uint16 negation, which also keeps 0 (no data) at 0
-        np.negative(xyz[..., 1], out=xyz[..., 1])
-    else:
-        xyz[..., 1] *= -1.0
+    # y negated; in the uint16 encoding -y is 65536 - v, uint16 negation, which also keeps 0 (no data) at 0
+    np.negative(xyz[..., 1], out=xyz[..., 1])
     boxes = boxes.copy()
     boxes[:, [1, 3]] = width - boxes[:, [3, 1]]
     return cv2.flip(bgr, 1), xyz, boxes
