@@ -51,6 +51,11 @@ _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 BASE: dict[str, Any] = {"imgsz": (320, 192), "loss": {}, "amp": "auto", "channels_last": False}
 
 
+#: The default demo's training since it grew to 416x256 (bf16 on this study's CPUs, channels-last, GIoU).
+_DEMO_416: dict[str, Any] = {"imgsz": (416, 256), "amp": "on", "channels_last": True,
+                             "loss": LossConfig(box="nll+giou")}
+
+
 class Variant(NamedTuple):
     """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings,
     where the anchors come from (``config`` or ``auto``, k-means)."""
@@ -97,12 +102,16 @@ VARIANTS: dict[str, Variant] = {
                                       "the demo's step time on a CPU with AVX-512 bf16)",
                                       {"imgsz": (416, 256), "amp": "on", "channels_last": True}),
     "k40-range-416x256-bf16-giou": Variant(40, _RANGE, "416x256, bf16 and channels-last; GIoU on the box means",
-                                           {"imgsz": (416, 256), "amp": "on", "channels_last": True,
-                                            "loss": LossConfig(box="nll+giou")}),
+                                           _DEMO_416),
     "k40-range-416x256-fp32-giou": Variant(40, _RANGE, "the default demo on a CPU without bf16 in hardware: "
                                            "416x256, float32, channels-last, GIoU",
-                                           {"imgsz": (416, 256), "amp": "off", "channels_last": True,
-                                            "loss": LossConfig(box="nll+giou")}),
+                                           {**_DEMO_416, "amp": "off"}),
+    "k40-range-416x256-bf16-giou-camdrop": Variant(40, {**_RANGE, "camera_dropout": 0.25},
+                                                   "the default demo; a quarter of the fused model's samples "
+                                                   "with a dark camera", _DEMO_416),
+    "k40-range-416x256-bf16-giou-hsv": Variant(40, {**_RANGE, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
+                                               "the default demo with colour and exposure jitter (RGB only)",
+                                               _DEMO_416),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
