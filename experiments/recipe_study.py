@@ -9,10 +9,13 @@ the test split; one row per model goes to OUT/study.csv (appended as runs
 finish) and the whole table to OUT/study.md.
 
     python experiments/recipe_study.py --out runs/study --variants k40-flip,k40-flip-zoom --seeds 0,1 \\
-        [--modalities xyz,fused] [--recordings runs/demo/recordings] [--device auto]
+        [--modalities xyz,fused] [--recordings runs/demo/recordings] [--world 0] [--device auto]
 
 The recordings are synthesised into OUT/recordings unless ``--recordings``
-names a demo run's folder that holds them. Datasets (one per k) and runs
+names a demo run's folder that holds them; ``--world N`` takes the world of
+``fusion demo --seed N`` (its recordings) instead of the default's, and the
+training seeds stay those of ``--seeds`` (one OUT per world: study.csv
+does not name it). Datasets (one per k) and runs
 that finished are not redone: rerun the same command after a stop.
 """
 
@@ -130,6 +133,7 @@ def main() -> int:
     parser.add_argument("--seeds", default="0")
     parser.add_argument("--modalities", default="xyz,fused")
     parser.add_argument("--recordings", type=Path, default=None)
+    parser.add_argument("--world", type=int, default=0, help="the world of `fusion demo --seed N`")
     parser.add_argument("--device", default="auto")
     args = parser.parse_args()
     variants = args.variants.split(",")
@@ -143,8 +147,8 @@ def main() -> int:
         with sigterm_raises():
             for variant in variants:
                 for seed in seeds:
-                    run_variant(args.out, args.recordings or args.out / "recordings", variant, seed, modalities,
-                                device)
+                    run_variant(args.out, args.recordings or args.out / "recordings", args.world, variant, seed,
+                                modalities, device)
     except (KeyboardInterrupt, Interrupted) as err:
         raise Interrupted(f"stopped: finished runs and each model's last epoch are kept in {args.out}; "
                           "run the same command again to continue") from err
@@ -159,15 +163,16 @@ def variant_preset(variant: str) -> tuple[DemoPreset, dict[str, Any]]:
     return load_preset("default").replace(k=v.k, augment={**_OFF, **v.augment}, **BASE), v.train
 
 
-def run_variant(out: Path, recordings: Path, variant: str, seed: int, modalities: list[Modality],
+def run_variant(out: Path, recordings: Path, world: int, variant: str, seed: int, modalities: list[Modality],
                 device: str) -> None:
-    """Train and score one variant at one seed (unless its rows are in study.csv already)."""
+    """Train and score one variant at one training seed on the recordings of one demo world (unless its rows are
+    in study.csv already)."""
     done = {(r["variant"], r["seed"], r["modality"]) for r in _rows(out / "study.csv")}
     todo = [m for m in modalities if (variant, str(seed), m) not in done]
     if not todo:
         return
     preset, settings = variant_preset(variant)
-    synthesised = synthesise(recordings, load_preset("default"))
+    synthesised = synthesise(recordings, load_preset("default").replace(seed=world))
     dataset = build(out / "datasets" / f"k{preset.k}", preset, synthesised.recordings).path
     folder = out / "runs" / variant / f"seed{seed}"
     jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m, VARIANTS[variant].anchors) for m in todo]
