@@ -115,6 +115,9 @@ VARIANTS: dict[str, Variant] = {
     "k40-range-416x256-bf16-giou-hsv": Variant(40, {**_RANGE, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
                                                "the default demo with colour and exposure jitter (RGB only)",
                                                _DEMO_416),
+    "k40-keep-416x256-bf16-giou": Variant(40, {**_RANGE, "xyz_zoom": "keep"},
+                                          "the default demo with zooms that keep XYZ's values (a bigger target "
+                                          "at the same range) instead of moving the scene in range", _DEMO_416),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
