@@ -38,8 +38,10 @@ from fusion_train.trainer import resolve_device
 
 from fusion_data.errors import FusionError, Interrupted
 
-#: The demo's augmentation settings (everything off); a variant lays its own over them.
-_OFF = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
+#: Every augmentation off, zooms keeping XYZ (the training default until it became `range`), so that each
+#: variant measures what it measured when it was added; a variant lays its own settings over them.
+_OFF = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0,
+        "xyz_zoom": "keep"}
 _FLIP = {"hflip": 0.5}
 _ZOOM = {"scale": 0.25, "translate": 0.1}
 #: The default demo's augmentation (flips, zooms without shift that move the scene in range).

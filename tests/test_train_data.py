@@ -635,3 +635,26 @@ def test_mosaic_range_zoom_moves_each_quadrant_by_its_own_scale():
     cells = [(cx, cy), (64 - cx, cy), (cx, 64 - cy), (64 - cx, 64 - cy)]
     expected = np.array([full / augment.letterbox_params((64, 48), c)[0] for c in cells])
     assert all(np.isclose(expected, r, rtol=1e-3).any() and r > 1 for r in ratios)
+
+
+@pytest.mark.parametrize("modality, zoom, called", [("fused", None, True), ("xyz", "range", True),
+                                                     ("fused", "keep", False), ("rgb", "range", False)])
+def test_zooms_move_the_xyz_scene_in_range_by_default(flat, monkeypatch, modality, zoom, called):
+    """The training default zooms XYZ as a sensor would see it nearer or farther (``range``), once per sample with
+    the zoom the warp used; ``keep`` and an RGB-only model leave XYZ's values as they are."""
+    seen: list[float] = []
+    real = augment.range_zoom
+
+    def recording(xyz, z):
+        seen.append(z)
+        return real(xyz, z)
+
+    monkeypatch.setattr(augment, "range_zoom", recording)
+    settings = {"hflip": 0.0, "scale": 0.25, "translate": 0.0, "hue": 0.0, "saturation": 1.0, "exposure": 1.0}
+    aug = AugmentConfig(**settings) if zoom is None else AugmentConfig(**settings, xyz_zoom=zoom)
+    assert AugmentConfig().xyz_zoom == "range"
+    data = train_set(flat, modality, aug)
+    data[0]
+    assert len(seen) == (1 if called else 0)
+    if called:
+        assert seen[0] != 1.0 and 0.5 < seen[0] < 2.5

@@ -95,8 +95,9 @@ class AugmentConfig(StrictModel):
                                  "LiDAR that returned nothing (XYZ without data), so that it also learns to find "
                                  "the target from RGB alone; never together with camera_dropout on one sample.")
     xyz_zoom: Literal["keep", "range"] = Field(
-        "keep", description="What a zoom does to XYZ: keep: coordinates keep their values (a bigger target at the "
-        "same range); range: the scene as if at 1/zoom its range (X, forward, divided by the zoom; Y and Z kept).")
+        "range", description="What a zoom does to XYZ: range: the scene as if at 1/zoom its range (X, forward, "
+        "divided by the zoom; Y and Z kept), what a sensor would see, and the better of the two in every "
+        "measurement so far; keep: coordinates keep their values (a bigger target at the same range).")
 
     @model_validator(mode="after")
     def _one_modality_dropped_at_most(self) -> AugmentConfig:
