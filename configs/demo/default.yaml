@@ -1,4 +1,4 @@
-# About 14 minutes on a 2-core CPU with AVX-512 BF16 (twice as long without bf16 in hardware): the nano model at
+# About 14 minutes on a 2-core CPU with AVX-512 BF16 (training 1.1x as long without bf16 in hardware): the nano model at
 # 416x256 in all four scene layouts.
 name: default
 # Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
@@ -8,8 +8,8 @@ seconds: {train: 27.2, val: 6.8, test: 8.8}
 k: 40
 model: nano
 # 416x256 (targets of 13-31 x 7-16 px), bf16 where the CPU computes it in hardware, the channels-last layout, and
-# GIoU on the box means: the input size and GIoU mended the fused model's low-light boxes, which missed IoU 0.5
-# at 320x192; bf16 and channels-last train the larger input in the time float32 trained 320x192
+# GIoU on the box means: the input size and GIoU lifted the fused model's low-light row, whose boxes missed IoU 0.5
+# at 320x192 (28 to 69 on the world of seed 0; still its weakest row in some worlds and training draws); bf16 and channels-last train the larger input in 1.1x the time float32 trained 320x192
 # (EXPERIMENTS.md, "A larger input in the same time, and GIoU").
 imgsz: [416, 256]
 epochs: 16
