@@ -117,6 +117,8 @@ VARIANTS: dict[str, Variant] = {
     "k40-range-416x256-bf16-giou-hsv": Variant(40, {**_RANGE, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
                                                "the default demo with colour and exposure jitter (RGB only)",
                                                _DEMO_416),
+    "k40-range-416x256-bf16-giou-ema": Variant(40, _RANGE, "the default demo, validated and tested with an "
+                                               "average of the weights (EMA)", {**_DEMO_416, **_EMA}),
     "k40-keep-416x256-bf16-giou": Variant(40, {**_RANGE, "xyz_zoom": "keep"},
                                           "the default demo with zooms that keep XYZ's values (a bigger target "
                                           "at the same range) instead of moving the scene in range", _DEMO_416),
