@@ -105,7 +105,7 @@ VARIANTS: dict[str, Variant] = {
                                  "pixels)", {"imgsz": (384, 224)}),
     "k40-range-416x256-bf16": Variant(40, _RANGE, "416x256 with bf16 autocast and the channels-last layout (about "
                                       "the demo's step time on a CPU with AVX-512 bf16)",
-                                      {"imgsz": (416, 256), "amp": "on", "channels_last": True}),
+                                      {**_DEMO_416, "loss": LossConfig()}),
     "k40-range-416x256-bf16-giou": Variant(40, _RANGE, "416x256, bf16 and channels-last; GIoU on the box means",
                                            _DEMO_416),
     "k40-range-416x256-fp32-giou": Variant(40, _RANGE, "the default demo on a CPU without bf16 in hardware: "

@@ -128,7 +128,7 @@ class TrainConfig(StrictModel):
     amp: Literal["auto", "native", "on", "off"] = Field(
         "auto", description="Mixed precision (bf16 on a CPU, fp16 or bf16 on CUDA). auto: on for CUDA; native: on "
         "for CUDA and for a CPU that computes bf16 in hardware (AVX-512 BF16 or AMX), where it is faster; on: "
-        "everywhere (an emulated bf16 is slower than float32).")
+        "everywhere (a CPU without those instructions has no measured gain); off: nowhere.")
     channels_last: bool = Field(False, description="Train in the channels-last memory layout (NHWC), which "
                                 "oneDNN's CPU convolutions and CUDA's tensor cores run faster; the same model, "
                                 "other rounding.")

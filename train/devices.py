@@ -29,8 +29,8 @@ def mixed_precision(cfg: TrainConfig, device: torch.device) -> bool:
 
 
 def cpu_has_bf16() -> bool:
-    """The CPU computes bf16 in hardware (AVX-512 BF16 or AMX tiles), so bf16 autocast runs faster than float32
-    there; an emulated bf16 runs slower."""
+    """The CPU computes bf16 in hardware (AVX-512 BF16 or AMX tiles), where bf16 autocast was measured faster than
+    float32; elsewhere bf16 has not been timed."""
     checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
     return any(check is not None and check() for check in checks)
 
