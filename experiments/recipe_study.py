@@ -15,7 +15,9 @@ The recordings are synthesised into OUT/recordings unless ``--recordings``
 names a demo run's folder that holds them; ``--world N`` takes the world of
 ``fusion demo --seed N`` (its recordings) instead of the default's, and the
 training seeds stay those of ``--seeds`` (one OUT per world: study.csv
-does not name it). Datasets (one per k) and runs
+does not name it). A variant that changes the training recordings (more,
+shorter flights) synthesises them into OUT/recordings-VARIANT, with the
+world's val and test recordings. Datasets (one per k) and runs
 that finished are not redone: rerun the same command after a stop.
 """
 
@@ -63,13 +65,15 @@ _DEMO_416: dict[str, Any] = {"imgsz": (416, 256), "amp": "on", "channels_last": 
 
 class Variant(NamedTuple):
     """One recipe: the accumulation, the augmentation over the demo's, what it tests, other training settings,
-    where the anchors come from (``config`` or ``auto``, k-means)."""
+    where the anchors come from (``config`` or ``auto``, k-means), and changes to the world's training
+    recordings (``train_flights`` and ``seconds`` of the demo preset; val and test stay the world's)."""
 
     k: int
     augment: dict[str, Any]
     tests: str
     train: dict[str, Any] = {}  # noqa: RUF012 - a NamedTuple default, never changed
     anchors: str = "config"
+    plan: dict[str, Any] = {}  # noqa: RUF012 - a NamedTuple default, never changed
 
 
 VARIANTS: dict[str, Variant] = {
@@ -122,6 +126,11 @@ VARIANTS: dict[str, Variant] = {
     "k40-keep-416x256-bf16-giou": Variant(40, {**_RANGE, "xyz_zoom": "keep"},
                                           "the default demo with zooms that keep XYZ's values (a bigger target "
                                           "at the same range) instead of moving the scene in range", _DEMO_416),
+    "k40-range-416x256-bf16-giou-tf2": Variant(40, _RANGE, "the default demo on twice the training flights, each "
+                                               "two thirds as long (scenes, lighting and flights of their own): "
+                                               "7 frames a flight, not 13, about as many samples; 15 epochs",
+                                               {**_DEMO_416, "epochs": 15}, plan={"train_flights": 2, "seconds": {
+                                                   **load_preset("default").seconds, "train": 36.8}}),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
@@ -179,8 +188,12 @@ def run_variant(out: Path, recordings: Path, world: int, variant: str, seed: int
     if not todo:
         return
     preset, settings = variant_preset(variant)
-    synthesised = synthesise(recordings, load_preset("default").replace(seed=world))
-    dataset = build(out / "datasets" / f"k{preset.k}", preset, synthesised.recordings).path
+    plan = VARIANTS[variant].plan
+    if plan:  # its own training recordings, beside the world's (recordings of one name must be of one plan)
+        recordings = out / f"recordings-{variant}"
+    synthesised = synthesise(recordings, load_preset("default").replace(seed=world, **plan))
+    dataset = build(out / "datasets" / (f"k{preset.k}-{variant}" if plan else f"k{preset.k}"), preset,
+                    synthesised.recordings).path
     folder = out / "runs" / variant / f"seed{seed}"
     jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m, VARIANTS[variant].anchors) for m in todo]
     model_cfg, cfg = train_settings(preset)

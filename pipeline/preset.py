@@ -55,6 +55,9 @@ class DemoPreset(StrictModel):
                                                         "(the training config's amp).")
     channels_last: bool = Field(False, description="Train in the channels-last memory layout.")
     layouts: tuple[str, ...] = Field(get_args(Layout), min_length=1)
+    train_flights: int = Field(1, ge=1, le=4, description="Training recordings per layout and flight pattern, "
+                               "each with its own seed (scene, lighting, flight draw); they share the training "
+                               "seconds. Val and test keep one.")
     track_seconds: float = Field(12.0, gt=0, description="Length of each of Table IV's four flights, which "
                                  "fusion detect runs with the fused model.")
     seed: int = Field(0, ge=0, le=MAX_SEED, description="Draws the world (every recording's seed) and the "

@@ -65,3 +65,28 @@ def test_a_demo_seed_draws_other_recordings_with_the_same_plan() -> None:
     assert not {r.seed for r in one} & {r.seed for r in zero}
     last = recording_plan(preset.replace(seed=MAX_SEED))
     assert max(r.seed for r in last) < 2**32  # the synthesiser's limit
+
+
+@pytest.mark.parametrize("train_flights", [2, 4])
+def test_repeated_training_flights_get_their_own_seeds_and_share_the_seconds(train_flights: int) -> None:
+    preset = load_preset("default")
+    preset = preset.replace(seconds={**preset.seconds, "train": 64.0})  # 1 s or more a recording, 4 flights or fewer
+    once, more = recording_plan(preset), recording_plan(preset.replace(train_flights=train_flights))
+    held_out = [(r.name, r.seed, r.seconds) for r in once if r.split != "train"]
+    assert [(r.name, r.seed, r.seconds) for r in more if r.split != "train"] == held_out
+    train = [r for r in more if r.split == "train"]
+    assert len(train) == train_flights * sum(r.split == "train" for r in once)
+    assert len({r.seed for r in more}) == len(more) == len({r.name for r in more})
+    assert len({r.seed for r in more} | {r.seed for r in recording_plan(preset.replace(seed=1, train_flights=train_flights))}) == 2 * len(more)
+    gl_field_square = [(r.name, r.seed) for r in train if r.name.startswith("gl-train-field-square")]
+    assert gl_field_square == [("gl-train-field-square", 1000)] + [
+        (f"gl-train-field-square-{n + 1}", 1000 + 250 * n) for n in range(1, train_flights)]
+    lengths = [r.seconds for r in train if r.subset == "GL"]
+    assert sum(lengths) == pytest.approx(preset.seconds["train"]) and len(set(lengths)) == 1
+
+
+def test_train_flights_is_bounded() -> None:
+    preset = load_preset("default")
+    for bad in (0, 5):
+        with pytest.raises(Exception, match="train_flights"):
+            preset.replace(train_flights=bad)

@@ -20,17 +20,17 @@ EARLIER = {
     "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.0}, "k": 10, "model": "nano",
               "imgsz": [128, 96], "epochs": 2, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 2,
               "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "loss": {}, "amp": "auto",
-              "channels_last": False, "layouts": ["field"], "track_seconds": 1.5},
+              "channels_last": False, "layouts": ["field"], "train_flights": 1, "track_seconds": 1.5},
     "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
                 "imgsz": [416, 256], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
                 "method": "discretized", "gamma": 0.1,
                 "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"},
                 "loss": {"box": "nll+giou"}, "amp": "native", "channels_last": True, "layouts": ALL_LAYOUTS,
-                "track_seconds": 12.0},
+                "train_flights": 1, "track_seconds": 12.0},
     "full": {"name": "full", "seconds": {"train": 120.0, "val": 30.0, "test": 40.0}, "k": 40, "model": "full",
              "imgsz": [512, 512], "epochs": 100, "batch": 16, "lr": 0.001, "optimizer": "sgd", "val_every": 1,
              "method": "discretized", "gamma": 0.1, "augment": {}, "loss": {}, "amp": "auto", "channels_last": False,
-             "layouts": ALL_LAYOUTS, "track_seconds": 12.0},
+             "layouts": ALL_LAYOUTS, "train_flights": 1, "track_seconds": 12.0},
 }
 
 
