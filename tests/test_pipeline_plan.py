@@ -77,7 +77,8 @@ def test_repeated_training_flights_get_their_own_seeds_and_share_the_seconds(tra
     train = [r for r in more if r.split == "train"]
     assert len(train) == train_flights * sum(r.split == "train" for r in once)
     assert len({r.seed for r in more}) == len(more) == len({r.name for r in more})
-    assert len({r.seed for r in more} | {r.seed for r in recording_plan(preset.replace(seed=1, train_flights=train_flights))}) == 2 * len(more)
+    other_world = recording_plan(preset.replace(seed=1, train_flights=train_flights))
+    assert not {r.seed for r in more} & {r.seed for r in other_world}
     gl_field_square = [(r.name, r.seed) for r in train if r.name.startswith("gl-train-field-square")]
     assert gl_field_square == [("gl-train-field-square", 1000)] + [
         (f"gl-train-field-square-{n + 1}", 1000 + 250 * n) for n in range(1, train_flights)]
