@@ -15,9 +15,10 @@ The recordings are synthesised into OUT/recordings unless ``--recordings``
 names a demo run's folder that holds them; ``--world N`` takes the world of
 ``fusion demo --seed N`` (its recordings) instead of the default's, and the
 training seeds stay those of ``--seeds`` (one OUT per world: study.csv
-does not name it). A variant that changes the training recordings (more,
-shorter flights) synthesises them into OUT/recordings-VARIANT, with the
-world's val and test recordings. Datasets (one per k) and runs
+does not name it). Variants keep the training flights they were measured
+on (one per pattern and layout unless they say otherwise); those that are
+not the default demo's are synthesised into OUT/recordings-PLAN (val and
+test are the same recordings; a folder of another plan is refused). Datasets (one per k) and runs
 that finished are not redone: rerun the same command after a stop.
 """
 
@@ -52,10 +53,15 @@ _RANGE = {**_FLIP, "scale": 0.25, "xyz_zoom": "range"}
 _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 
 
+#: The recordings every variant trained on until the default demo flew twice the training flights (commit
+#: 111d1b2 and before: one 1.7 s recording per pattern and layout); a variant's ``plan`` lays its own over them.
+_PLAN_BEFORE: dict[str, Any] = {"train_flights": 1, "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}}
+
+
 #: What every variant starts from besides k and the augmentations: the default demo's training until its input
 #: grew to 416x256 with bf16, channels-last and GIoU (themselves variants here), so that each variant's rows
 #: keep meaning what they meant when they were measured.
-BASE: dict[str, Any] = {"imgsz": (320, 192), "loss": {}, "amp": "auto", "channels_last": False}
+BASE: dict[str, Any] = {"imgsz": (320, 192), "epochs": 16, "loss": {}, "amp": "auto", "channels_last": False}
 
 
 #: The default demo's training since it grew to 416x256 (bf16 on this study's CPUs, channels-last, GIoU).
@@ -130,7 +136,7 @@ VARIANTS: dict[str, Variant] = {
                                                "two thirds as long (scenes, lighting and flights of their own): "
                                                "7 frames a flight, not 13, about as many samples; 15 epochs",
                                                {**_DEMO_416, "epochs": 15}, plan={"train_flights": 2, "seconds": {
-                                                   **load_preset("default").seconds, "train": 36.8}}),
+                                                   **_PLAN_BEFORE["seconds"], "train": 36.8}}),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
@@ -179,6 +185,15 @@ def variant_preset(variant: str) -> tuple[DemoPreset, dict[str, Any]]:
     return load_preset("default").replace(k=v.k, augment={**_OFF, **v.augment}, **BASE), v.train
 
 
+def plan_tag(plan: DemoPreset) -> str | None:
+    """None when ``plan`` records the default demo's training flights (a demo's recordings serve), else a name
+    for its own recordings and datasets (``2x36.8s``: two flights per pattern and layout, 36.8 s per subset)."""
+    default = load_preset("default")
+    if (plan.train_flights, plan.seconds) == (default.train_flights, default.seconds):
+        return None
+    return f"{plan.train_flights}x{plan.seconds['train']:g}s"
+
+
 def run_variant(out: Path, recordings: Path, world: int, variant: str, seed: int, modalities: list[Modality],
                 device: str) -> None:
     """Train and score one variant at one training seed on the recordings of one demo world (unless its rows are
@@ -188,11 +203,12 @@ def run_variant(out: Path, recordings: Path, world: int, variant: str, seed: int
     if not todo:
         return
     preset, settings = variant_preset(variant)
-    plan = VARIANTS[variant].plan
-    if plan:  # its own training recordings, beside the world's (recordings of one name must be of one plan)
-        recordings = out / f"recordings-{variant}"
-    synthesised = synthesise(recordings, load_preset("default").replace(seed=world, **plan))
-    dataset = build(out / "datasets" / (f"k{preset.k}-{variant}" if plan else f"k{preset.k}"), preset,
+    plan = load_preset("default").replace(seed=world, **{**_PLAN_BEFORE, **VARIANTS[variant].plan})
+    tag = plan_tag(plan)
+    if tag:  # recordings of another plan than the default demo's: beside the world's, one folder per plan
+        recordings = out / f"recordings-{tag}"
+    synthesised = synthesise(recordings, plan)
+    dataset = build(out / "datasets" / (f"k{preset.k}-{tag}" if tag else f"k{preset.k}"), preset,
                     synthesised.recordings).path
     folder = out / "runs" / variant / f"seed{seed}"
     jobs = [TrainJob(f"{variant} seed {seed} {m}", dataset, m, folder / m, VARIANTS[variant].anchors) for m in todo]

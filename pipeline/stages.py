@@ -20,6 +20,7 @@ from fusion_train.config import Modality
 from fusion_train.pool import JobResult, Say, TrainJob, train_jobs
 
 from fusion_data.dataset.format import SPLITS
+from fusion_data.errors import StateError
 from fusion_data.ingest.recording import recording_name
 
 if TYPE_CHECKING:
@@ -121,8 +122,31 @@ def synthesise(folder: Path, preset: DemoPreset, progress: bool = False) -> Synt
     folder.mkdir(parents=True, exist_ok=True)
     recordings = [Recording(planned, folder / f"{planned.name}.bag") for planned in recording_plan(preset)]
     missing = [r for r in recordings if not (r.path.exists() and truth_path(r.path).exists())]
+    for r in recordings:
+        if r not in missing:
+            _check_planned(r)
     synthesize_many([(_synth_config(r.planned), r.path) for r in missing], progress)
     return Synthesised(folder, tuple(recordings), len(missing))
+
+
+#: What a recording's sidecar must agree on with the plan to be reused: a folder of another plan or world holds
+#: recordings of the same names that fly something else.
+_PLANNED_KEYS = ("scenario", "flight", "seed", "duration_s", "layout")
+
+
+def _check_planned(recording: Recording) -> None:
+    """Raise StateError when the recording on disk was written for another plan than ``recording.planned``."""
+    from fusion_data.dataset.sidecar import load_truth, truth_path
+
+    def planned(config: dict) -> dict:
+        return {**config, "layout": config.get("world", {}).get("layout")}
+
+    written = planned(load_truth(truth_path(recording.path)).get("config", {}))
+    wanted = planned(_synth_config(recording.planned).model_dump(mode="json"))
+    for key in _PLANNED_KEYS:
+        if written.get(key) != wanted[key]:
+            raise StateError(f"{recording.path}: written for another plan ({key} {written.get(key)}, this plan's "
+                             f"{wanted[key]}); choose another folder")
 
 
 def _synth_config(planned: PlannedRecording) -> SynthConfig:

@@ -12,12 +12,12 @@ from fusion_pipeline.preset import MAX_SEED, load_preset
 from fusion_data.synth.world import FLIGHTS
 
 PRESETS = ("quick", "default", "full")
-#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since its recordings grew by
-#: 0.2 s for k = 40; quick: since its test recordings became 1 s, the shortest): a changed name, seed or length
-#: would make other recordings (and other figures) than the published ones.
+#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since it flies two training
+#: flights per pattern and layout; quick: since its test recordings became 1 s, the shortest): a changed name,
+#: seed or length would make other recordings (and other figures) than the published ones.
 PLAN_DIGESTS = {
     "quick": "a847246a33b08ef16cd691749b0d50a9a8a77c552c2ff5670b8668b63ad1e490",
-    "default": "926b8de330c887af4993c671e0a22d8802cac412e1a40fcf56367dfb9b5ea98d",
+    "default": "bd588d3ca8ce9fcb7a47e788c1fbf98b9c61c110cefc8ccc27aa9a4ac05d2f82",
     "full": "e792ea3af3e864dcedf80a0fb2bffcc5c7fbf29dea5262cf0e546d6c70d9d702",
 }
 
@@ -47,7 +47,7 @@ def test_recording_plan_gives_every_recording_its_own_seed_and_rotates_val_and_t
         for layout in preset.layouts:
             flights = {split: [r.flight for r in plan if (r.subset, r.split, r.layout) == (subset, split, layout)]
                        for split in ("train", "val", "test")}
-            assert sorted(flights["train"]) == sorted(FLIGHT_PATTERNS)
+            assert sorted(flights["train"]) == sorted(FLIGHT_PATTERNS * preset.train_flights)
             assert len(flights["val"]) == len(flights["test"]) == 1 and flights["val"] != flights["test"]
     if len(preset.layouts) == 4:  # four layouts: every pattern is flown once in val and once in test
         for split in ("val", "test"):
@@ -70,7 +70,8 @@ def test_a_demo_seed_draws_other_recordings_with_the_same_plan() -> None:
 @pytest.mark.parametrize("train_flights", [2, 4])
 def test_repeated_training_flights_get_their_own_seeds_and_share_the_seconds(train_flights: int) -> None:
     preset = load_preset("default")
-    preset = preset.replace(seconds={**preset.seconds, "train": 64.0})  # 1 s or more a recording, 4 flights or fewer
+    # one flight per pattern and layout against more; 1 s or more a recording with up to 4
+    preset = preset.replace(seconds={**preset.seconds, "train": 64.0}, train_flights=1)
     once, more = recording_plan(preset), recording_plan(preset.replace(train_flights=train_flights))
     held_out = [(r.name, r.seed, r.seconds) for r in once if r.split != "train"]
     assert [(r.name, r.seed, r.seconds) for r in more if r.split != "train"] == held_out
