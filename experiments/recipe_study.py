@@ -58,6 +58,10 @@ _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 _PLAN_BEFORE: dict[str, Any] = {"train_flights": 1, "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}}
 
 
+#: Twice the training flights, two thirds as long (the default demo's since commit b5a72f9).
+_PLAN_TF2: dict[str, Any] = {"train_flights": 2, "seconds": {**_PLAN_BEFORE["seconds"], "train": 36.8}}
+
+
 #: What every variant starts from besides k and the augmentations: the default demo's training until its input
 #: grew to 416x256 with bf16, channels-last and GIoU (themselves variants here), so that each variant's rows
 #: keep meaning what they meant when they were measured.
@@ -135,8 +139,11 @@ VARIANTS: dict[str, Variant] = {
     "k40-range-416x256-bf16-giou-tf2": Variant(40, _RANGE, "the default demo on twice the training flights, each "
                                                "two thirds as long (scenes, lighting and flights of their own): "
                                                "7 frames a flight, not 13, about as many samples; 15 epochs",
-                                               {**_DEMO_416, "epochs": 15}, plan={"train_flights": 2, "seconds": {
-                                                   **_PLAN_BEFORE["seconds"], "train": 36.8}}),
+                                               {**_DEMO_416, "epochs": 15}, plan=_PLAN_TF2),
+    "k40-range-416x256-bf16-giou-tf2-hsv": Variant(40, {**_RANGE, "hue": 0.1, "saturation": 1.5, "exposure": 1.5},
+                                                   "twice the training flights, with colour and exposure jitter "
+                                                   "(RGB only)", {**_DEMO_416, "epochs": 15},
+                                                   plan=_PLAN_TF2),
     "k40-range-giou": Variant(40, _RANGE, "the range-zoom recipe; GIoU on the box means, NLL on the sigmas",
                               {"loss": LossConfig(box="nll+giou")}),
     "k40-range-drop-both": Variant(40, {**_RANGE, "camera_dropout": 0.2, "lidar_dropout": 0.2},
