@@ -53,12 +53,13 @@ _RANGE = {**_FLIP, "scale": 0.25, "xyz_zoom": "range"}
 _EMA = {"ema": True, "ema_decay": 0.995, "ema_ramp": 100}
 
 
-#: The recordings every variant trained on until the default demo flew twice the training flights (commit
-#: 111d1b2 and before: one 1.7 s recording per pattern and layout); a variant's ``plan`` lays its own over them.
+#: The recordings every variant is measured on unless it says otherwise: the default demo's plan, one 1.7 s
+#: training recording per pattern and layout; a variant's ``plan`` lays its own over it.
 _PLAN_BEFORE: dict[str, Any] = {"train_flights": 1, "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}}
 
 
-#: Twice the training flights, two thirds as long (the default demo's since commit b5a72f9).
+#: Twice the training flights, two thirds as long (the default demo's at b5a72f9 and 0ba149c only: five worlds
+#: did not bear out the probes, EXPERIMENTS.md).
 _PLAN_TF2: dict[str, Any] = {"train_flights": 2, "seconds": {**_PLAN_BEFORE["seconds"], "train": 36.8}}
 
 

@@ -41,12 +41,11 @@ from fusion_train.trainer import resolve_device
 
 from fusion_data.errors import FusionError, Interrupted
 
-#: Sizes: ``cpu`` is the demo's settings with 1.6x the training samples (1408: the demo's 32 training flights a
-#: subset, 1.5 s each), twice the test flights and 24 epochs; on a 2-core CPU one model takes about a minute an
-#: epoch (``--only gamma=0.1/fused`` at commit 6ff3cbf), so the six take about 2.5 hours. ``gpu`` is the paper's
-#: model and input.
+#: Sizes: ``cpu`` is the demo's settings with 1.7x the training flights, twice the test flights and 24 epochs;
+#: on a 2-core CPU one model takes about a minute an epoch (``--only gamma=0.1/fused`` at commit 6ff3cbf), so
+#: the six take about 2.5 hours. ``gpu`` is the paper's model and input.
 SIZES = {
-    "cpu": load_preset("default").replace(name="table3-cpu", seconds={"train": 48.0, "val": 6.0, "test": 16.0},
+    "cpu": load_preset("default").replace(name="table3-cpu", seconds={"train": 40.0, "val": 6.0, "test": 16.0},
                                           epochs=24),
     "gpu": load_preset("full").replace(name="table3-gpu"),
     # the tests' check that the script runs: the quick demo's data, one epoch per model

@@ -12,12 +12,12 @@ from fusion_pipeline.preset import MAX_SEED, load_preset
 from fusion_data.synth.world import FLIGHTS
 
 PRESETS = ("quick", "default", "full")
-#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since it flies two training
-#: flights per pattern and layout; quick: since its test recordings became 1 s, the shortest): a changed name,
+#: SHA-256 of the JSON list of (name, seed, seconds) of each preset's plan (default: since its recordings grew by
+#: 0.2 s for k = 40; quick: since its test recordings became 1 s, the shortest): a changed name,
 #: seed or length would make other recordings (and other figures) than the published ones.
 PLAN_DIGESTS = {
     "quick": "a847246a33b08ef16cd691749b0d50a9a8a77c552c2ff5670b8668b63ad1e490",
-    "default": "bd588d3ca8ce9fcb7a47e788c1fbf98b9c61c110cefc8ccc27aa9a4ac05d2f82",
+    "default": "926b8de330c887af4993c671e0a22d8802cac412e1a40fcf56367dfb9b5ea98d",
     "full": "e792ea3af3e864dcedf80a0fb2bffcc5c7fbf29dea5262cf0e546d6c70d9d702",
 }
 

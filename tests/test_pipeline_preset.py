@@ -14,19 +14,19 @@ NO_AUGMENT = {"hflip": 0.0, "scale": 0.0, "translate": 0.0, "hue": 0.0, "saturat
 ALL_LAYOUTS = ["field", "street", "forest", "hangar"]
 #: The demo's sizes (what a run folder's demo.json holds): full as before the presets became YAML files; quick
 #: since it was cut to stay under a minute (1 s test flights, two epochs); default since the training recipe
-#: study (k = 40, flips and range zooms, recordings 0.2 s longer), the larger input in the same time (416x256,
-#: bf16 where the CPU has it, channels-last, GIoU) and twice the training flights, two thirds as long.
+#: study (k = 40, flips and range zooms, recordings 0.2 s longer) and the larger input in the same time (416x256,
+#: bf16 where the CPU has it, channels-last, GIoU).
 EARLIER = {
     "quick": {"name": "quick", "seconds": {"train": 4.0, "val": 1.0, "test": 1.0}, "k": 10, "model": "nano",
               "imgsz": [128, 96], "epochs": 2, "batch": 8, "lr": 0.003, "optimizer": "adam", "val_every": 2,
               "method": "discretized", "gamma": 0.1, "augment": NO_AUGMENT, "loss": {}, "amp": "auto",
               "channels_last": False, "layouts": ["field"], "train_flights": 1, "track_seconds": 1.5},
-    "default": {"name": "default", "seconds": {"train": 36.8, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
-                "imgsz": [416, 256], "epochs": 15, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
+    "default": {"name": "default", "seconds": {"train": 27.2, "val": 6.8, "test": 8.8}, "k": 40, "model": "nano",
+                "imgsz": [416, 256], "epochs": 16, "batch": 8, "lr": 0.002, "optimizer": "adam", "val_every": 2,
                 "method": "discretized", "gamma": 0.1,
                 "augment": {**NO_AUGMENT, "hflip": 0.5, "scale": 0.25, "xyz_zoom": "range"},
                 "loss": {"box": "nll+giou"}, "amp": "native", "channels_last": True, "layouts": ALL_LAYOUTS,
-                "train_flights": 2, "track_seconds": 12.0},
+                "train_flights": 1, "track_seconds": 12.0},
     "full": {"name": "full", "seconds": {"train": 120.0, "val": 30.0, "test": 40.0}, "k": 40, "model": "full",
              "imgsz": [512, 512], "epochs": 100, "batch": 16, "lr": 0.001, "optimizer": "sgd", "val_every": 1,
              "method": "discretized", "gamma": 0.1, "augment": {}, "loss": {}, "amp": "auto", "channels_last": False,

@@ -39,10 +39,10 @@ def test_a_variant_flying_other_training_flights_than_the_demo_synthesises_them_
     variant = "k40-range-416x256-bf16-giou-tf2"
     study.run_variant(tmp_path / "out", world, 3, variant, 1, ["fused"], "cpu")
     study.run_variant(tmp_path / "out", world, 3, "k40-range-416x256-bf16-giou", 1, ["fused"], "cpu")
-    # the default demo flies two 1.15 s training flights per pattern and layout: its world's recordings serve
-    # the variant that flies them; a variant measured on one 1.7 s flight gets its own
-    assert synthesised == [(world, 3, 2, 36.8), (tmp_path / "out" / "recordings-1x27.2s", 3, 1, 27.2)]
-    assert built == [tmp_path / "out" / "datasets" / "k40", tmp_path / "out" / "datasets" / "k40-1x27.2s"]
+    # the default demo flies one 1.7 s training flight per pattern and layout: its world's recordings serve the
+    # variants that fly it; one that flies two 1.15 s flights gets recordings of its own
+    assert synthesised == [(tmp_path / "out" / "recordings-2x36.8s", 3, 2, 36.8), (world, 3, 1, 27.2)]
+    assert built == [tmp_path / "out" / "datasets" / "k40-2x36.8s", tmp_path / "out" / "datasets" / "k40"]
     assert [(seed, epochs) for seed, epochs, _ in trained] == [(1, 15), (1, 16)]
     rows = (tmp_path / "out" / "study.csv").read_text().splitlines()
     assert [r.split(",")[:4] for r in rows[1:]] == [[variant, "40", "1", "fused"],

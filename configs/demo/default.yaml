@@ -1,14 +1,10 @@
 # About 14 minutes on a 2-core CPU with AVX-512 BF16 (training 1.1x as long without bf16 in hardware): the nano model at
 # 416x256 in all four scene layouts.
 name: default
-# Recording per subset and split, shared over layouts, flights and repeats. Training flies each pattern twice in
-# each layout, each flight with its own seed (scene, lighting, flight draw): 32 recordings of 1.15 s a subset,
-# 7 frames each once k = 40 scans at 100 Hz (the paper's 400 ms) have been gathered. Val and test fly one
-# recording of 1.7 s and 2.2 s per layout (13 and 18 frames): 896 / 208 / 288 samples. Twice the flights, two
-# thirds as long, for about as many samples, lifted the fused model's low-light row in three worlds and halved
-# its spread over training seeds (EXPERIMENTS.md, "More, shorter training flights").
-seconds: {train: 36.8, val: 6.8, test: 8.8}
-train_flights: 2
+# Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
+# 2.2 s per test recording, of which k = 40 scans at 100 Hz (the paper's 400 ms) leave 1.3 s and 1.8 s of
+# frames: 832 / 208 / 288 samples, as many as at the k = 20 of earlier versions.
+seconds: {train: 27.2, val: 6.8, test: 8.8}
 k: 40
 model: nano
 # 416x256 (targets of 13-31 x 7-16 px), bf16 where the CPU computes it in hardware, the channels-last layout, and
@@ -16,8 +12,7 @@ model: nano
 # at 320x192 (28 to 69 on the world of seed 0; still its weakest row in some worlds and training draws); bf16 and channels-last train the larger input in 1.1x the time float32 trained 320x192
 # (EXPERIMENTS.md, "A larger input in the same time, and GIoU").
 imgsz: [416, 256]
-# 15 epochs of 896 samples: 1680 steps, as the 1664 of 16 epochs on the 832 of one flight per pattern.
-epochs: 15
+epochs: 16
 batch: 8
 lr: 0.002
 optimizer: adam
