@@ -18,8 +18,9 @@ training seeds stay those of ``--seeds`` (one OUT per world: study.csv
 does not name it). Variants keep the training flights they were measured
 on (one per pattern and layout unless they say otherwise); those that are
 not the default demo's are synthesised into OUT/recordings-PLAN (val and
-test are the same recordings; a folder of another plan is refused). Datasets (one per k) and runs
-that finished are not redone: rerun the same command after a stop.
+test are the same recordings; a folder of another plan is refused).
+Datasets (one per k and plan) and runs that finished are not redone: rerun
+the same command after a stop.
 """
 
 from __future__ import annotations
