@@ -9,6 +9,7 @@ import pytest
 from fusion_pipeline.plan import FLIGHT_PATTERNS, MIN_SECONDS, recording_plan
 from fusion_pipeline.preset import MAX_SEED, load_preset
 
+from fusion_data.errors import ConfigError
 from fusion_data.synth.world import FLIGHTS
 
 PRESETS = ("quick", "default", "full")
@@ -90,5 +91,5 @@ def test_repeated_training_flights_get_their_own_seeds_and_share_the_seconds(tra
 def test_train_flights_is_bounded() -> None:
     preset = load_preset("default")
     for bad in (0, 5):
-        with pytest.raises(Exception, match="train_flights"):
+        with pytest.raises(ConfigError, match="train_flights"):
             preset.replace(train_flights=bad)
