@@ -1,5 +1,5 @@
-# About 14 minutes on a 2-core CPU with AVX-512 BF16 (training 1.1x as long without bf16 in hardware): the nano model at
-# 416x256 in all four scene layouts.
+# 8-14 minutes on a 2-core CPU with AVX-512 BF16 (8.0 at commit 3bdbf1f, 13.4 at 28da238 in a slower session; training
+# 1.1x as long without bf16 in hardware): the nano model at 416x256 in all four scene layouts.
 name: default
 # Recording per subset and split, shared over layouts and flights: 1.7 s per training and val recording and
 # 2.2 s per test recording, of which k = 40 scans at 100 Hz (the paper's 400 ms) leave 1.3 s and 1.8 s of
