@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -10,15 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from experiment_scripts import EXPERIMENTS, load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "box_fit.py"
+SCRIPT = EXPERIMENTS / "box_fit.py"
 
 
 def _box_fit():
-    spec = importlib.util.spec_from_file_location("box_fit", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("box_fit")
 
 
 def _write(folder: Path, truths: list[tuple[str, list[float]]], detections: list[tuple[int, list[float], float]]):

@@ -7,9 +7,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from experiment_scripts import EXPERIMENTS, load_script
 from shared_files import link_recordings
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "table3.py"
+SCRIPT = EXPERIMENTS / "table3.py"
 
 
 @pytest.mark.slow
@@ -42,12 +43,7 @@ def test_table3_script_trains_six_models_and_writes_both_tables(tmp_path: Path, 
 
 
 def _table3():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("table3", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("table3")
 
 
 def _stub_stages(table3, monkeypatch) -> None:

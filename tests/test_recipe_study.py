@@ -2,18 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from types import SimpleNamespace
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "recipe_study.py"
+from experiment_scripts import load_script
 
 
 def _recipe_study():
-    spec = importlib.util.spec_from_file_location("recipe_study", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("recipe_study")
 
 
 def test_a_variant_flying_other_training_flights_than_the_demo_synthesises_them_beside_the_worlds(tmp_path: Path,
